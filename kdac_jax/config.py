@@ -1,0 +1,260 @@
+"""One typed, frozen run configuration: loaded from `configs/*.yaml`, overridden from the command line,
+validated once (before anything is compiled) with errors that name the field and the allowed range."""
+
+import dataclasses
+import pathlib
+import typing
+
+import yaml
+
+CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, mistyped or outside its allowed range."""
+
+
+@dataclasses.dataclass(frozen=True)
+class KDACConfig:
+    """Every knob of a KDAC run. Defaults are the paper's (Tables II and III, ant preset)."""
+
+    env: str = "ant"
+    """Environment name: a brax environment (ant, halfcheetah, walker2d, ...) or `point_mass`."""
+    backend: str = "mjx"
+    """Physics backend for brax environments (mjx, generalized, positional, spring)."""
+    num_envs: int = 64
+    """Environments stepped in parallel."""
+    total_steps: int = 1_000_000
+    """Environment steps (transitions) of the run, warmup included: T of eq. 23."""
+    episode_length: int = 1000
+    """Time limit; reaching it truncates (bootstraps), it does not terminate."""
+    seed: int = 0
+    """Seed of every random draw of the run."""
+
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the actor MLP."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the quantile critic MLP."""
+    num_quantiles: int = 200
+    """N, quantile locations output by the critic."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critic."""
+    batch_size: int = 256
+    """M, transitions per gradient step."""
+    discount: float = 0.99
+    """gamma."""
+    target_smoothing: float = 0.005
+    """xi, Polyak rate of both target networks after every gradient step."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions."""
+    warmup_steps: int = 10_000
+    """Transitions collected with uniform random actions before the first gradient step."""
+    update_ratio: float = 1.0
+    """Gradient steps per collected transition; update_ratio * num_envs must be a whole number
+    (the gradient steps per vectorised env step)."""
+
+    eta: float = 1.0
+    """Boltzmann softmax temperature of eq. 27 (KL regularisation strength)."""
+    k_start: float = 0.1
+    """Fraction of quantiles clipped at the start (eq. 23)."""
+    k_end: float = 0.01
+    """Fraction of quantiles clipped after the decay (eq. 23)."""
+    k_decay: float = 0.4
+    """d_decay: fraction of total_steps over which K decays (eq. 23)."""
+    mc_samples: int = 50
+    """n, Monte-Carlo actions sampled around a and a' (eq. 26)."""
+    mc_noise_mean: float = 0.0
+    """mu of the Monte-Carlo action noise (eq. 26)."""
+    mc_noise_std: float = 0.1
+    """sigma of the Monte-Carlo action noise (eq. 26)."""
+    mc_clip_actions: bool = True
+    """Clip Monte-Carlo actions to the action bounds [-1, 1]."""
+    kl_regularization: bool = True
+    """False gives the "no KL" ablation: target r + gamma (1 - d) sorted theta(s', a')."""
+    huber_kappa: float = 1.0
+    """kappa of the Huber loss (eq. 17)."""
+    explore_noise: float = 0.0
+    """Std of Gaussian noise added to the acting target actor (the paper adds none)."""
+
+    log_every: int = 10_000
+    """Environment steps per jitted training chunk; metrics are logged once per chunk."""
+    eval_every: int = 50_000
+    """Environment steps between deterministic evaluations (rounded to whole chunks)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation, run in parallel."""
+    output_dir: str = "runs"
+    """Folder under which each run gets its own directory."""
+    run_name: str = ""
+    """Name of this run's directory; empty means `<env>-s<seed>-<timestamp>`."""
+
+    @property
+    def updates_per_env_step(self) -> int:
+        """Gradient steps per vectorised environment step."""
+        return round(self.update_ratio * self.num_envs)
+
+    @property
+    def chunk_env_steps(self) -> int:
+        """Vectorised environment steps advanced by one jitted training chunk."""
+        return max(1, self.log_every // self.num_envs)
+
+    @property
+    def warmup_env_steps(self) -> int:
+        """Vectorised environment steps of uniform random warmup."""
+        return -(-self.warmup_steps // self.num_envs)
+
+    def validate(self) -> "KDACConfig":
+        """Raises ConfigError naming the first bad field and its allowed range; returns self."""
+        _check_types(self)
+
+        def need(ok, field, allowed):
+            if not ok:
+                raise ConfigError(f"{field}={getattr(self, field)!r} is invalid: {allowed}")
+
+        for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
+                      "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes"):
+            need(getattr(self, field) > 0, field, "must be a positive integer")
+        need(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
+        need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",
+             "must be a non-empty list of positive widths")
+        need(all(w > 0 for w in self.critic_hidden) and self.critic_hidden, "critic_hidden",
+             "must be a non-empty list of positive widths")
+        for field in ("actor_lr", "critic_lr", "eta", "k_decay", "huber_kappa"):
+            need(getattr(self, field) > 0, field, "must be > 0")
+        need(0.0 <= self.discount <= 1.0, "discount", "must be in [0, 1]")
+        need(0.0 < self.target_smoothing <= 1.0, "target_smoothing", "must be in (0, 1]")
+        need(0.0 <= self.k_start < 1.0, "k_start", "must be in [0, 1)")
+        need(0.0 <= self.k_end < 1.0, "k_end", "must be in [0, 1)")
+        need(self.k_end <= self.k_start, "k_end", f"must be <= k_start={self.k_start}")
+        need(self.mc_noise_std >= 0, "mc_noise_std", "must be >= 0")
+        need(self.explore_noise >= 0, "explore_noise", "must be >= 0")
+        need(self.update_ratio > 0, "update_ratio", "must be > 0")
+        need(abs(self.update_ratio * self.num_envs - self.updates_per_env_step) < 1e-9
+             and self.updates_per_env_step >= 1, "update_ratio",
+             f"update_ratio * num_envs (num_envs={self.num_envs}) must be a whole number >= 1")
+        need(self.buffer_size >= self.batch_size, "buffer_size",
+             f"must be >= batch_size={self.batch_size}")
+        need(self.warmup_env_steps * self.num_envs >= self.batch_size, "warmup_steps",
+             f"must be >= batch_size={self.batch_size} so the first batch can be sampled")
+        need(self.buffer_size >= self.num_envs, "buffer_size", f"must be >= num_envs={self.num_envs}")
+        need(self.warmup_steps < self.total_steps, "warmup_steps",
+             f"must be < total_steps={self.total_steps}")
+        need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
+             "must be one of mjx, generalized, positional, spring")
+        return self
+
+
+def _check_types(config: KDACConfig) -> None:
+    hints = typing.get_type_hints(KDACConfig)
+    for field in dataclasses.fields(config):
+        value, hint = getattr(config, field.name), hints[field.name]
+        if hint is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif hint is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif hint == tuple[int, ...]:
+            ok = isinstance(value, tuple) and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in value)
+        else:
+            ok = isinstance(value, hint)
+        if not ok:
+            raise ConfigError(f"{field.name}={value!r} has the wrong type: expected {_type_name(hint)}")
+
+
+def _type_name(hint) -> str:
+    return "list of int" if hint == tuple[int, ...] else hint.__name__
+
+
+def field_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(KDACConfig)]
+
+
+def field_docs() -> dict[str, str]:
+    """Field name -> the docstring under it in this file (used for `--help`)."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(KDACConfig))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def parse_value(name: str, text: str):
+    """Parses a command-line string for field `name` into its typed value (YAML syntax)."""
+    if name not in field_names():
+        raise ConfigError(f"unknown config field {name!r}; known fields: {', '.join(field_names())}")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{name}={text!r} is not a valid value: {err}") from None
+    return _coerce(name, value)
+
+
+def _coerce(name: str, value):
+    hint = typing.get_type_hints(KDACConfig)[name]
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint is str and value is None:
+        return ""
+    if hint == tuple[int, ...] and isinstance(value, (list, tuple)):
+        return tuple(value)
+    if hint == tuple[int, ...] and isinstance(value, int) and not isinstance(value, bool):
+        return (value,)
+    return value
+
+
+def preset_path(env: str) -> pathlib.Path:
+    return CONFIG_DIR / f"{env}.yaml"
+
+
+def load_yaml(path) -> dict:
+    """Reads a YAML mapping of config fields; unknown keys are errors, not ignored."""
+    path = pathlib.Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {err}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping of field: value")
+    unknown = sorted(set(raw) - set(field_names()))
+    if unknown:
+        raise ConfigError(f"config file {str(path)!r} has unknown keys {unknown}; "
+                          f"known fields: {', '.join(field_names())}")
+    return {k: _coerce(k, v) for k, v in raw.items()}
+
+
+def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
+    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < file < overrides.
+
+    The preset is chosen by the env named in the overrides (or in `config_file`); an env without a
+    preset file uses the defaults.
+    """
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(field_names()))
+    if unknown:
+        raise ConfigError(f"unknown config fields {unknown}; known fields: {', '.join(field_names())}")
+    from_file = load_yaml(config_file) if config_file else {}
+    env = overrides.get("env", from_file.get("env", KDACConfig.env))
+    from_preset = load_yaml(preset_path(env)) if preset_path(env).exists() else {}
+    values = {**from_preset, **from_file, **overrides}
+    return KDACConfig(**values).validate()
+
+
+def to_dict(config: KDACConfig) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+
+
+def from_dict(values: dict) -> KDACConfig:
+    unknown = sorted(set(values) - set(field_names()))
+    if unknown:
+        raise ConfigError(f"unknown config fields {unknown}")
+    return KDACConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()

@@ -1,0 +1,145 @@
+"""Vectorised brax / MJX environments with time limits and auto-reset that keep the true next obs.
+
+Brax's own AutoResetWrapper replaces a finished episode's observation with a cached first state's;
+here the transition keeps the true s' and finished environments get a fresh random reset.
+"""
+
+import jax
+import jax.numpy as jnp
+from brax import envs as brax_envs
+from brax.envs.base import Env, State
+from flax import struct
+
+from kdac_jax.config import ConfigError
+from kdac_jax.replay_buffer import Transition
+
+
+class PointMass(Env):
+    """A cheap 2-D task for tests and CPU demos: move a point to the origin.
+
+    obs = position, action = velocity in [-1, 1]^2 (scaled by 0.1 per step), reward =
+    exp(-4 |pos|^2) in (0, 1]; the episode terminates when the point leaves the box [-2, 2]^2.
+    A random policy scores far below one that heads for the origin.
+    """
+
+    def reset(self, rng) -> State:
+        pos = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros(())
+        return State(pipeline_state=pos, obs=pos, reward=zero, done=zero)
+
+    def step(self, state: State, action) -> State:
+        pos = state.pipeline_state + 0.1 * jnp.clip(action, -1.0, 1.0)
+        reward = jnp.exp(-4.0 * jnp.sum(pos**2))
+        done = jnp.any(jnp.abs(pos) > 2.0).astype(jnp.float32)
+        return state.replace(pipeline_state=pos, obs=pos, reward=reward, done=done)
+
+    @property
+    def observation_size(self) -> int:
+        return 2
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+
+LOCAL_ENVS = {"point_mass": PointMass}
+
+
+def available_envs() -> list[str]:
+    return sorted(set(brax_envs._envs) | set(LOCAL_ENVS))
+
+
+def make_env(name: str, backend: str = "mjx") -> Env:
+    """A single (unbatched) environment by name; unknown names list the available ones."""
+    if name in LOCAL_ENVS:
+        return LOCAL_ENVS[name]()
+    if name not in brax_envs._envs:
+        raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}")
+    return brax_envs.get_environment(name, backend=backend)
+
+
+def check_env_name(name: str) -> None:
+    if name not in available_envs():
+        raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}")
+
+
+@struct.dataclass
+class EnvState:
+    """Batched environment carry: brax state, per-env episode counters, reset key."""
+
+    brax_state: State
+    episode_step: jax.Array
+    episode_return: jax.Array
+    key: jax.Array
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Episodes that ended in one vectorised step: sum of their returns and how many."""
+
+    return_sum: jax.Array
+    count: jax.Array
+
+
+@struct.dataclass
+class VectorEnv:
+    env: Env = struct.field(pytree_node=False)
+    num_envs: int = struct.field(pytree_node=False)
+    episode_length: int = struct.field(pytree_node=False)
+
+    @property
+    def obs_size(self) -> int:
+        return self.env.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    def _reset_all(self, key) -> State:
+        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+
+    def reset(self, key) -> EnvState:
+        key, reset_key = jax.random.split(key)
+        zeros = jnp.zeros((self.num_envs,))
+        return EnvState(brax_state=self._reset_all(reset_key),
+                        episode_step=zeros.astype(jnp.int32), episode_return=zeros, key=key)
+
+    def step(self, state: EnvState, action) -> tuple[EnvState, Transition, EpisodeStats]:
+        """Steps every env; finished ones (terminated or at the time limit) are reset afresh.
+
+        The returned transition holds the true next observation; `terminated` is set only by the
+        environment's own termination, never by the time limit (truncation bootstraps).
+        """
+        current = state.brax_state
+        nxt = jax.vmap(self.env.step)(current, action)
+        episode_step = state.episode_step + 1
+        terminated = nxt.done > 0.5
+        done = terminated | (episode_step >= self.episode_length)
+        episode_return = state.episode_return + nxt.reward
+        transition = Transition(obs=current.obs, action=action, reward=nxt.reward,
+                                next_obs=nxt.obs, terminated=terminated.astype(jnp.float32))
+        stats = EpisodeStats(return_sum=jnp.sum(jnp.where(done, episode_return, 0.0)),
+                             count=jnp.sum(done.astype(jnp.int32)))
+
+        key, reset_key = jax.random.split(state.key)
+
+        def reset_finished(_):
+            fresh = self._reset_all(reset_key)
+            pick = lambda f, n: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), f, n)
+            return jax.tree.map(pick, fresh, nxt)
+
+        # A real branch (not vmapped): most steps end no episode and skip the reset entirely.
+        brax_state = jax.lax.cond(jnp.any(done), reset_finished, lambda _: nxt, None)
+        new_state = EnvState(brax_state=brax_state,
+                             episode_step=jnp.where(done, 0, episode_step),
+                             episode_return=jnp.where(done, 0.0, episode_return), key=key)
+        return new_state, transition, stats
+
+
+def make_vector_env(config) -> VectorEnv:
+    return VectorEnv(env=make_env(config.env, config.backend), num_envs=config.num_envs,
+                     episode_length=config.episode_length)

@@ -1,0 +1,121 @@
+"""One KDAC gradient step (Algorithm 1, update phase): critic (eq. 28) -> actor (eq. 29) -> Polyak.
+
+Gradient flow: the critic loss differentiates only the current critic psi (the target uses psi- and
+phi- under stop_gradient); the actor loss differentiates only the actor phi through the updated critic.
+"""
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from kdac_jax import losses
+from kdac_jax.networks import init_params, make_networks
+from kdac_jax.replay_buffer import Transition
+
+
+@struct.dataclass
+class TrainState:
+    actor_params: dict
+    critic_params: dict
+    target_actor_params: dict
+    target_critic_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    grad_steps: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """The pure functions of the learner; `update` is what the trainer scans over."""
+
+    init: Callable
+    update: Callable
+    critic_loss: Callable
+    actor_loss: Callable
+    policy: Callable
+
+
+def sample_mc_actions(key, action, num_samples, mean, std, clip):
+    """Monte-Carlo action set of eq. 26: [B, A] -> [B, n, A], a^j = a + eps^j, eps^j ~ N(mean, std^2)."""
+    noise = mean + std * jax.random.normal(key, (action.shape[0], num_samples, action.shape[-1]))
+    samples = action[:, None, :] + noise
+    return jnp.clip(samples, -1.0, 1.0) if clip else samples
+
+
+def make_learner(config, obs_size: int, action_size: int) -> Learner:
+    actor, critic = make_networks(config, action_size)
+    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+
+    def critic_at_samples(params, obs, actions):
+        """Critic at one state per row and n actions per row, vmapped over the sample axis: [B, n, N]."""
+        return jax.vmap(lambda a: critic.apply(params, obs, a), in_axes=1, out_axes=1)(actions)
+
+    def bellman_target(target_actor_params, target_critic_params, batch: Transition, key):
+        discount = config.discount * (1.0 - batch.terminated)
+        next_action = actor.apply(target_actor_params, batch.next_obs)
+        if not config.kl_regularization:
+            q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
+            return losses.distributional_td_target(q_next, batch.reward, discount)
+        key_s, key_next = jax.random.split(key)
+        mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
+                  std=config.mc_noise_std, clip=config.mc_clip_actions)
+        actions_s = jnp.concatenate(
+            [batch.action[:, None], sample_mc_actions(key_s, batch.action, **mc)], axis=1)
+        q_s = critic_at_samples(target_critic_params, batch.obs, actions_s)
+        q_next_mc = critic_at_samples(target_critic_params, batch.next_obs,
+                                      sample_mc_actions(key_next, next_action, **mc))
+        return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next_mc, batch.reward,
+                                            discount, config.eta)
+
+    def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped):
+        target = jax.lax.stop_gradient(
+            bellman_target(target_actor_params, target_critic_params, batch, key))
+        quantiles = critic.apply(critic_params, batch.obs, batch.action)
+        loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped, config.huber_kappa)
+        return loss, {"target_mean": jnp.mean(target)}
+
+    def actor_loss(actor_params, critic_params, obs, num_clipped):
+        quantiles = critic.apply(critic_params, obs, actor.apply(actor_params, obs))
+        q_clip = losses.clipped_mean(quantiles, num_clipped)
+        return -jnp.mean(q_clip), {"q_clip": jnp.mean(q_clip)}
+
+    def init(key) -> TrainState:
+        actor_params, critic_params = init_params(actor, critic, key, obs_size, action_size)
+        return TrainState(actor_params=actor_params, critic_params=critic_params,
+                          target_actor_params=actor_params, target_critic_params=critic_params,
+                          actor_opt_state=actor_opt.init(actor_params),
+                          critic_opt_state=critic_opt.init(critic_params),
+                          grad_steps=jnp.zeros((), jnp.int32))
+
+    def update(state: TrainState, batch: Transition, key, num_clipped):
+        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic_params, state.target_actor_params, state.target_critic_params, batch, key,
+            num_clipped)
+        c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
+        critic_params = optax.apply_updates(state.critic_params, c_updates)
+
+        (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.actor_params, critic_params, batch.obs, num_clipped)
+        a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state)
+        actor_params = optax.apply_updates(state.actor_params, a_updates)
+
+        xi = config.target_smoothing
+        state = state.replace(
+            actor_params=actor_params, critic_params=critic_params,
+            target_actor_params=optax.incremental_update(actor_params, state.target_actor_params, xi),
+            target_critic_params=optax.incremental_update(critic_params, state.target_critic_params, xi),
+            actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
+            grad_steps=state.grad_steps + 1)
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
+        return state, metrics
+
+    def policy(actor_params, obs):
+        """Deterministic action pi(s; params) in [-1, 1]."""
+        return actor.apply(actor_params, obs)
+
+    return Learner(init=init, update=update, critic_loss=critic_loss, actor_loss=actor_loss,
+                   policy=policy)

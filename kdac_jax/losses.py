@@ -1,0 +1,136 @@
+"""The paper's math as small pure functions (Gong et al., KDAC; equation numbers are the paper's).
+
+Shapes: B = batch, n = Monte-Carlo action samples, N = quantiles. Every function works under `jit`
+with the number of clipped quantiles K traced: clipping is a sort plus a mask over the static N, so
+one compiled program serves the whole K schedule (eq. 23).
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+
+
+def num_clipped_quantiles(step, total_steps, num_quantiles, k_start, k_end, decay):
+    """Number of clipped (dropped) top quantiles K, eq. 23.
+
+    K = floor(max(k_start - (k_start - k_end) / (T * decay) * t, k_end) * N).
+
+    Args:
+      step: environment steps taken so far, t (may be traced).
+      total_steps: total environment steps of the run, T.
+      num_quantiles: N.
+      k_start, k_end: fractions of N clipped at the start and at the end of the decay.
+      decay: fraction of the run, d_decay, over which K decays from k_start to k_end.
+    Returns:
+      int32 scalar K.
+    """
+    t = jnp.asarray(step, jnp.float32)
+    slope = (k_start - k_end) / (total_steps * decay)
+    fraction = jnp.maximum(k_start - slope * t, k_end)
+    return jnp.floor(fraction * num_quantiles).astype(jnp.int32)
+
+
+def boltzmann_softmax(values, eta, axis):
+    """Boltzmann softmax operator of eq. 27: sum over `axis` of softmax(eta * values) * values.
+
+    `jax.nn.softmax` subtracts the max, so large eta * values neither overflow nor underflow.
+    """
+    weights = jax.nn.softmax(eta * values, axis=axis)
+    return jnp.sum(weights * values, axis=axis)
+
+
+def kl_regularized_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta):
+    """KL-regularised distributional Bellman target, eq. 25 with eq. 27, per sorted quantile index.
+
+    T_i = theta_i(s, a) - B_eta theta_i(s) + r + discount * B_eta theta_i(s').
+
+    Args:
+      q_sa: [B, N] target-critic quantiles at (s, a), unsorted.
+      q_s_mc: [B, n, N] target-critic quantiles at the n actions sampled around a (eq. 26).
+      q_next_mc: [B, n, N] target-critic quantiles at the n actions sampled around a' = pi(s'; phi-).
+      reward: [B].
+      discount: [B], gamma, or 0 where s' is terminal.
+      eta: Boltzmann temperature (KL regularisation strength).
+    Returns:
+      [B, N] target indexed by sorted quantile index.
+    """
+    chex.assert_rank([q_sa, q_s_mc, q_next_mc, reward, discount], [2, 3, 3, 1, 1])
+    chex.assert_equal_shape([q_s_mc, q_next_mc])
+    chex.assert_equal_shape_prefix([q_sa, q_s_mc, reward, discount], 1)
+    chex.assert_equal(q_sa.shape[-1], q_s_mc.shape[-1])
+    b_s = boltzmann_softmax(jnp.sort(q_s_mc, axis=-1), eta, axis=1)
+    b_next = boltzmann_softmax(jnp.sort(q_next_mc, axis=-1), eta, axis=1)
+    return jnp.sort(q_sa, axis=-1) - b_s + reward[:, None] + discount[:, None] * b_next
+
+
+def distributional_td_target(q_next, reward, discount):
+    """Target without KL regularisation (the paper's "no KL" ablation, eq. 19 on sorted quantiles).
+
+    T_i = r + discount * sorted(theta(s', a'))_i.
+
+    Args:
+      q_next: [B, N] target-critic quantiles at (s', a' = pi(s'; phi-)), unsorted.
+      reward: [B].
+      discount: [B], gamma, or 0 where s' is terminal.
+    Returns:
+      [B, N] target indexed by sorted quantile index.
+    """
+    chex.assert_rank([q_next, reward, discount], [2, 1, 1])
+    chex.assert_equal_shape_prefix([q_next, reward, discount], 1)
+    return reward[:, None] + discount[:, None] * jnp.sort(q_next, axis=-1)
+
+
+def _kept_mask(num_quantiles, num_clipped):
+    """[N] float mask, 1 for the lowest N - K sorted indices (eq. 21)."""
+    return (jnp.arange(num_quantiles) < num_quantiles - num_clipped).astype(jnp.float32)
+
+
+def huber(u, kappa):
+    """Huber loss L_kappa(u), eq. 17."""
+    abs_u = jnp.abs(u)
+    return jnp.where(abs_u <= kappa, 0.5 * u**2, kappa * (abs_u - 0.5 * kappa))
+
+
+def clipped_quantile_huber_loss(quantiles, target, num_clipped, kappa=1.0):
+    """Clipped quantile-regression Huber loss, eq. 28 (with eqs. 16-17), averaged over the batch.
+
+    J = 1/(N-K)^2 sum_{i<N-K} sum_{j<N-K} rho_{tau_i}(T_j - theta_i(s, a)), tau_i = (2i + 1) / (2N),
+    rho_tau(u) = |tau - 1{u < 0}| L_kappa(u).
+
+    Args:
+      quantiles: [B, N] current-critic outputs at (s, a), unsorted (sorted here; gradients flow
+        through the sort to the selected outputs).
+      target: [B, N] Bellman target indexed by sorted quantile index (no gradient is taken).
+      num_clipped: K, int scalar (may be traced).
+      kappa: Huber threshold.
+    Returns:
+      scalar loss.
+    """
+    chex.assert_rank([quantiles, target], 2)
+    chex.assert_equal_shape([quantiles, target])
+    num_quantiles = quantiles.shape[-1]
+    theta = jnp.sort(quantiles, axis=-1)
+    tau = (2.0 * jnp.arange(num_quantiles) + 1.0) / (2.0 * num_quantiles)
+    u = jax.lax.stop_gradient(target)[:, None, :] - theta[:, :, None]  # [B, i, j]
+    rho = jnp.abs(tau[None, :, None] - (u < 0.0)) * huber(u, kappa)
+    kept = _kept_mask(num_quantiles, num_clipped)
+    pair_mask = kept[:, None] * kept[None, :]
+    num_kept = jnp.asarray(num_quantiles - num_clipped, jnp.float32)
+    per_sample = jnp.sum(rho * pair_mask, axis=(1, 2)) / num_kept**2
+    return jnp.mean(per_sample)
+
+
+def clipped_mean(quantiles, num_clipped):
+    """Mean of the lowest N - K sorted quantiles: Q_clip of eqs. 22 and 24, used by eq. 29.
+
+    Args:
+      quantiles: [B, N] critic outputs, unsorted.
+      num_clipped: K, int scalar (may be traced).
+    Returns:
+      [B] clipped means.
+    """
+    chex.assert_rank(quantiles, 2)
+    num_quantiles = quantiles.shape[-1]
+    kept = _kept_mask(num_quantiles, num_clipped)
+    num_kept = jnp.asarray(num_quantiles - num_clipped, jnp.float32)
+    return jnp.sum(jnp.sort(quantiles, axis=-1) * kept, axis=-1) / num_kept

@@ -1,0 +1,137 @@
+"""The fused trainer: env stepping, replay insertion, sampling, updates and the K schedule under one
+`jax.jit` + `lax.scan` per chunk, with the whole run state in one named, donated carry.
+
+training_chunk -> env_step (act with the target actor, store, then `updates_per_env_step` x sgd_step)
+"""
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from kdac_jax import losses, replay_buffer
+from kdac_jax.envs import EnvState, VectorEnv, make_vector_env
+from kdac_jax.evaluation import make_evaluator
+from kdac_jax.learner import Learner, TrainState, make_learner
+
+
+@struct.dataclass
+class TrainingCarry:
+    """Everything a run needs to continue exactly: learner, buffer, envs, rng key, counters."""
+
+    train_state: TrainState
+    buffer: replay_buffer.ReplayBuffer
+    env_state: EnvState
+    key: jax.Array
+    env_steps: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """Pure jitted functions of one run shape (see `make_train`)."""
+
+    init: Callable
+    warmup: Callable
+    train_chunk: Callable
+    evaluate: Callable
+    learner: Learner
+    venv: VectorEnv
+    trace_counts: dict
+
+
+def make_train(config) -> Trainer:
+    """Builds the jitted functions of a run.
+
+    - `init(key) -> carry`: fresh networks, empty buffer, reset envs;
+    - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
+    - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
+      followed by `config.updates_per_env_step` gradient steps; the carry is donated;
+    - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi).
+    """
+    venv = make_vector_env(config)
+    eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
+    learner = make_learner(config, venv.obs_size, venv.action_size)
+    evaluate_params = make_evaluator(eval_venv, learner.policy)
+    trace_counts = {"warmup": 0, "train_chunk": 0, "evaluate": 0}
+
+    def init(key) -> TrainingCarry:
+        key, learner_key, env_key = jax.random.split(key, 3)
+        return TrainingCarry(
+            train_state=learner.init(learner_key),
+            buffer=replay_buffer.init_buffer(config.buffer_size, venv.obs_size, venv.action_size),
+            env_state=venv.reset(env_key), key=key, env_steps=jnp.zeros((), jnp.int32))
+
+    def collect(carry: TrainingCarry, action) -> tuple[TrainingCarry, object]:
+        env_state, transition, stats = venv.step(carry.env_state, action)
+        return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
+                             env_state=env_state,
+                             env_steps=carry.env_steps + config.num_envs), stats
+
+    def warmup(carry: TrainingCarry) -> TrainingCarry:
+        trace_counts["warmup"] += 1
+
+        def random_step(carry, _):
+            key, action_key = jax.random.split(carry.key)
+            action = jax.random.uniform(action_key, (config.num_envs, venv.action_size),
+                                        minval=-1.0, maxval=1.0)
+            carry, _ = collect(carry.replace(key=key), action)
+            return carry, None
+
+        carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
+        return carry
+
+    def sgd_step(train_state, key, buffer, num_clipped):
+        sample_key, update_key = jax.random.split(key)
+        batch = replay_buffer.sample(buffer, sample_key, config.batch_size)
+        return learner.update(train_state, batch, update_key, num_clipped)
+
+    def env_step(carry: TrainingCarry, _):
+        key, act_key, update_key = jax.random.split(carry.key, 3)
+        obs = carry.env_state.brax_state.obs
+        action = learner.policy(carry.train_state.target_actor_params, obs)
+        if config.explore_noise > 0:
+            noise = config.explore_noise * jax.random.normal(act_key, action.shape)
+            action = jnp.clip(action + noise, -1.0, 1.0)
+        carry, stats = collect(carry.replace(key=key), action)
+        num_clipped = losses.num_clipped_quantiles(
+            carry.env_steps, config.total_steps, config.num_quantiles, config.k_start,
+            config.k_end, config.k_decay)
+        train_state, metrics = jax.lax.scan(
+            lambda ts, k: sgd_step(ts, k, carry.buffer, num_clipped), carry.train_state,
+            jax.random.split(update_key, config.updates_per_env_step))
+        metrics = jax.tree.map(jnp.mean, metrics)
+        metrics.update(num_clipped=num_clipped, episode_return_sum=stats.return_sum,
+                       episode_count=stats.count)
+        return carry.replace(train_state=train_state), metrics
+
+    def train_chunk(carry: TrainingCarry):
+        trace_counts["train_chunk"] += 1
+        carry, per_step = jax.lax.scan(env_step, carry, None, length=config.chunk_env_steps)
+        episodes = jnp.sum(per_step.pop("episode_count"))
+        return_sum = jnp.sum(per_step.pop("episode_return_sum"))
+        metrics = {f"training/{name}": jnp.mean(value) for name, value in per_step.items()}
+        metrics["training/num_clipped"] = per_step["num_clipped"][-1]
+        metrics["training/episodes"] = episodes
+        metrics["training/episode_return"] = jnp.where(
+            episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
+        metrics["training/finite"] = _all_finite(
+            (per_step["critic_loss"], per_step["actor_loss"], carry.train_state))
+        metrics["env_steps"] = carry.env_steps
+        return carry, metrics
+
+    def evaluate(carry: TrainingCarry, key):
+        trace_counts["evaluate"] += 1
+        return evaluate_params(carry.train_state.actor_params, key)
+
+    return Trainer(init=jax.jit(init), warmup=jax.jit(warmup, donate_argnums=0),
+                   train_chunk=jax.jit(train_chunk, donate_argnums=0),
+                   evaluate=jax.jit(evaluate), learner=learner, venv=venv,
+                   trace_counts=trace_counts)
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves))
