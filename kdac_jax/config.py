@@ -85,6 +85,12 @@ class KDACConfig:
     """Environment steps between deterministic evaluations (rounded to whole chunks)."""
     eval_episodes: int = 10
     """Episodes per evaluation, run in parallel."""
+    checkpoint_every: int = 100_000
+    """Environment steps between checkpoints (rounded to whole chunks); one is also saved at the end."""
+    keep_checkpoints: int = 3
+    """Newest checkpoints kept on disk."""
+    checkpoint_buffer: bool = True
+    """Include the replay buffer in checkpoints (needed for an exact resume)."""
     output_dir: str = "runs"
     """Folder under which each run gets its own directory."""
     run_name: str = ""
@@ -114,7 +120,8 @@ class KDACConfig:
                 raise ConfigError(f"{field}={getattr(self, field)!r} is invalid: {allowed}")
 
         for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
-                      "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes"):
+                      "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes",
+                      "checkpoint_every", "keep_checkpoints"):
             need(getattr(self, field) > 0, field, "must be a positive integer")
         need(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
         need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",

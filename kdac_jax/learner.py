@@ -34,6 +34,7 @@ class Learner:
 
     init: Callable
     update: Callable
+    bellman_target: Callable
     critic_loss: Callable
     actor_loss: Callable
     policy: Callable
@@ -117,5 +118,5 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         """Deterministic action pi(s; params) in [-1, 1]."""
         return actor.apply(actor_params, obs)
 
-    return Learner(init=init, update=update, critic_loss=critic_loss, actor_loss=actor_loss,
-                   policy=policy)
+    return Learner(init=init, update=update, bellman_target=bellman_target,
+                   critic_loss=critic_loss, actor_loss=actor_loss, policy=policy)

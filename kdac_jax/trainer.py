@@ -116,8 +116,11 @@ def make_train(config) -> Trainer:
         metrics["training/episodes"] = episodes
         metrics["training/episode_return"] = jnp.where(
             episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
-        metrics["training/finite"] = _all_finite(
-            (per_step["critic_loss"], per_step["actor_loss"], carry.train_state))
+        ts = carry.train_state
+        metrics["training/finite_critic"] = _all_finite(
+            (per_step["critic_loss"], ts.critic_params, ts.target_critic_params))
+        metrics["training/finite_actor"] = _all_finite(
+            (per_step["actor_loss"], ts.actor_params, ts.target_actor_params))
         metrics["env_steps"] = carry.env_steps
         return carry, metrics
 

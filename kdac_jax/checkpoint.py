@@ -1,0 +1,143 @@
+"""Orbax checkpoints of the whole training carry, plus the resolved config, and policy export.
+
+Orbax writes each step into a temporary directory and renames it only once complete, so a run killed
+mid-save leaves nothing that `latest_step` would pick up; the previous checkpoint stays valid.
+"""
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from kdac_jax import config as config_lib
+
+# Fields that define what the saved state means: a resume must not change them.
+STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "actor_hidden",
+                "critic_hidden", "num_quantiles", "buffer_size", "checkpoint_buffer")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, unreadable or does not fit the requested config."""
+
+
+def checkpoint_dir(run_dir) -> pathlib.Path:
+    return pathlib.Path(run_dir).resolve() / "checkpoints"
+
+
+def _manager(run_dir, keep: int | None = None, read_only: bool = False) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only,
+                                           enable_async_checkpointing=False, read_only=read_only)
+    return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options)
+
+
+def _saved_tree(carry, with_buffer: bool):
+    return carry if with_buffer else carry.replace(buffer=None)
+
+
+class Checkpointer:
+    """Saves the training carry (and config) every time `save` is called; keeps the newest few."""
+
+    def __init__(self, run_dir, config):
+        self.config = config
+        self._manager = _manager(run_dir, keep=config.keep_checkpoints)
+
+    def save(self, carry) -> int:
+        step = int(carry.env_steps)
+        tree = _saved_tree(carry, self.config.checkpoint_buffer)
+        self._manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(tree),
+            config=ocp.args.JsonSave(config_lib.to_dict(self.config))), force=True)
+        self._manager.wait_until_finished()
+        return step
+
+    def close(self):
+        self._manager.close()
+
+
+def latest_step(run_dir) -> int | None:
+    if not checkpoint_dir(run_dir).is_dir():
+        return None
+    manager = _manager(run_dir, read_only=True)
+    try:
+        return manager.latest_step()
+    finally:
+        manager.close()
+
+
+def load_config(run_dir, step: int | None = None) -> config_lib.KDACConfig:
+    """The config saved with a checkpoint (the latest unless `step` is given)."""
+    step = _require_step(run_dir, step)
+    manager = _manager(run_dir, read_only=True)
+    try:
+        saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+    except Exception as err:  # orbax raises many types for unreadable files
+        raise CheckpointError(f"checkpoint {step} in {run_dir} is unreadable: {err}") from None
+    finally:
+        manager.close()
+    return config_lib.from_dict(saved["config"])
+
+
+def check_compatible(saved: config_lib.KDACConfig, requested: config_lib.KDACConfig) -> None:
+    changed = [f"{f} ({getattr(saved, f)!r} -> {getattr(requested, f)!r})" for f in STATE_FIELDS
+               if getattr(saved, f) != getattr(requested, f)]
+    if changed:
+        raise CheckpointError("cannot resume: the checkpoint was made with a different "
+                              + ", ".join(changed) + "; these fields define the saved state")
+
+
+def restore(run_dir, template_carry, config, step: int | None = None):
+    """Restores the carry saved at `step` (latest by default) into the structure of `template_carry`.
+
+    When the checkpoint holds no replay buffer, the template's (empty) buffer is kept.
+    """
+    step = _require_step(run_dir, step)
+    tree = _saved_tree(template_carry, config.checkpoint_buffer)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
+    manager = _manager(run_dir, read_only=True)
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract)))["state"]
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
+    finally:
+        manager.close()
+    if not config.checkpoint_buffer:
+        restored = restored.replace(buffer=template_carry.buffer)
+    return restored
+
+
+def _require_step(run_dir, step):
+    if not pathlib.Path(run_dir).is_dir():
+        raise CheckpointError(f"run directory {str(run_dir)!r} does not exist")
+    available = latest_step(run_dir)
+    if available is None:
+        raise CheckpointError(f"run directory {str(run_dir)!r} holds no complete checkpoint")
+    return available if step is None else step
+
+
+def load_policy(run_dir, step: int | None = None):
+    """A jitted deterministic policy `obs -> action` from a run's checkpoint (latest by default).
+
+    Restores only the actor parameters: no optimiser, replay buffer or environment is built.
+    Returns (policy, config).
+    """
+    from kdac_jax.envs import make_env
+    from kdac_jax.networks import Actor
+
+    config = load_config(run_dir, step)
+    step = _require_step(run_dir, step)
+    env = make_env(config.env, config.backend)
+    actor = Actor(env.action_size, tuple(config.actor_hidden))
+    template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+    manager = _manager(run_dir, read_only=True)
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+            item={"train_state": {"actor_params": abstract}}, partial_restore=True)))["state"]
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
+    finally:
+        manager.close()
+    params = restored["train_state"]["actor_params"]
+    return jax.jit(lambda obs: actor.apply(params, obs)), config

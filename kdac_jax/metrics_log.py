@@ -1,0 +1,61 @@
+"""Run logs: one JSON object a line (metrics.jsonl) and TensorBoard event files (tb/)."""
+
+import json
+import math
+import os
+import pathlib
+
+import numpy as np
+
+
+def _plain(value):
+    value = float(np.asarray(value))
+    return value if math.isfinite(value) else None
+
+
+class MetricsLog:
+    """Appends namespaced scalars (`training/...`, `eval/...`) keyed by `env_steps`.
+
+    Each record is one line written and flushed whole, so a crash can leave at most a partial last
+    line, which `read_metrics` skips.
+    """
+
+    def __init__(self, run_dir, tensorboard: bool = True):
+        self.path = pathlib.Path(run_dir) / "metrics.jsonl"
+        self._file = open(self.path, "a", buffering=1)
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(pathlib.Path(run_dir) / "tb"))
+
+    def write(self, env_steps: int, metrics: dict) -> dict:
+        record = {"env_steps": int(env_steps), **{k: _plain(v) for k, v in metrics.items()}}
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        if self._tb is not None:
+            for key, value in record.items():
+                if key != "env_steps" and value is not None:
+                    self._tb.add_scalar(key, value, int(env_steps))
+            self._tb.flush()
+        return record
+
+    def close(self):
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(run_dir) -> list[dict]:
+    """All complete records of a run's metrics.jsonl, in order."""
+    records = []
+    path = pathlib.Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        return records
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records

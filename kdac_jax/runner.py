@@ -1,0 +1,163 @@
+"""The Python edge of a run: drives jitted chunks, evaluation, checkpoints, logs and the progress bar.
+
+Every schedule (evaluation, checkpoints, eval keys) is a function of the carry's env step counter, so
+a resumed run repeats exactly what an uninterrupted one does.
+"""
+
+import json
+import os
+import pathlib
+import time
+
+import jax
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from kdac_jax import checkpoint
+from kdac_jax import config as config_lib
+from kdac_jax.metrics_log import MetricsLog, read_metrics
+from kdac_jax.trainer import make_train
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or parameter became NaN/Inf; the run stopped without saving the bad state."""
+
+
+class RunDirError(RuntimeError):
+    """The output directory cannot hold this run."""
+
+
+def write_atomic(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def new_run_dir(config) -> pathlib.Path:
+    """Creates this run's directory with its resolved config; refuses one that holds anything."""
+    name = config.run_name or f"{config.env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = pathlib.Path(config.output_dir) / name
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
+                          "resume it with --resume, or pick another --run_name / --output_dir")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
+    except OSError as err:
+        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
+    return run_dir
+
+
+def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
+    """The saved run's config with `overrides`; refuses changes to what the saved state means."""
+    run_dir = pathlib.Path(run_dir)
+    if not (run_dir / "config.yaml").is_file():
+        raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
+    saved = checkpoint.load_config(run_dir)
+    requested = config_lib.from_dict({**config_lib.to_dict(saved), **overrides})
+    checkpoint.check_compatible(saved, requested)
+    write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(requested)))
+    return requested
+
+
+def _keep_metrics_up_to(run_dir, env_steps: int) -> None:
+    """Drops log records past the resumed checkpoint: the resumed run writes them again, identically."""
+    kept = [r for r in read_metrics(run_dir) if r["env_steps"] <= env_steps]
+    write_atomic(pathlib.Path(run_dir) / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+
+
+def _crossed(before: int, after: int, every: int) -> bool:
+    return after // every > before // every
+
+
+def _eval_key(config, env_steps: int):
+    return jax.random.fold_in(jax.random.PRNGKey(config.seed + 7919), env_steps)
+
+
+def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None):
+    """Runs (or resumes) training in `run_dir`; returns the final summary dict.
+
+    `max_chunks` stops after that many chunks of this call (used to test interrupted runs).
+    Raises NonFiniteError when training diverges; the last good checkpoint stays on disk.
+    """
+    run_dir = pathlib.Path(run_dir)
+    trainer = make_train(config)
+    checkpointer = checkpoint.Checkpointer(run_dir, config)
+    log = MetricsLog(run_dir)
+    start = time.time()
+    carry = trainer.init(jax.random.PRNGKey(config.seed))
+    if resume:
+        carry = checkpoint.restore(run_dir, carry, config)
+        _keep_metrics_up_to(run_dir, int(carry.env_steps))
+    else:
+        carry = trainer.warmup(carry)
+
+    t0 = time.time()
+    train_chunk = trainer.train_chunk.lower(carry).compile()
+    compile_s = time.time() - t0
+
+    chunk_steps = config.chunk_env_steps * config.num_envs
+    warmup_total = config.warmup_env_steps * config.num_envs
+    end_steps = warmup_total + -(-(config.total_steps - warmup_total) // chunk_steps) * chunk_steps
+    env_steps = int(carry.env_steps)
+    bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
+               dynamic_ncols=True, desc=run_dir.name)
+    last_eval, chunks, record = None, 0, {}
+    try:
+        while env_steps < end_steps and (max_chunks is None or chunks < max_chunks):
+            t = time.time()
+            carry, metrics = train_chunk(carry)
+            metrics = jax.device_get(metrics)
+            elapsed = time.time() - t
+            before, env_steps = env_steps, int(metrics.pop("env_steps"))
+            chunks += 1
+            _check_finite(metrics, env_steps, checkpoint.latest_step(run_dir))
+            metrics["training/sps"] = chunk_steps / elapsed
+            metrics["training/updates_per_s"] = (
+                config.chunk_env_steps * config.updates_per_env_step / elapsed)
+            metrics["training/compile_s"] = compile_s
+            if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
+                metrics.update(jax.device_get(trainer.evaluate(carry, _eval_key(config, env_steps))))
+                last_eval = float(metrics["eval/episode_return"])
+            record = log.write(env_steps, metrics)
+            if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
+                checkpointer.save(carry)
+            bar.update(env_steps - before)
+            bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
+                            ups=f"{metrics['training/updates_per_s']:.0f}",
+                            eval=f"{last_eval:.1f}" if last_eval is not None else "-")
+    except KeyboardInterrupt:
+        step = checkpointer.save(carry)
+        bar.write(f"interrupted: saved checkpoint at env step {step} in {run_dir}")
+        raise
+    finally:
+        bar.close()
+        log.close()
+        checkpointer.close()
+
+    summary = {"env_steps": env_steps, "wall_s": time.time() - start, "compile_s": compile_s,
+               "eval/episode_return": record.get("eval/episode_return"),
+               "finished": env_steps >= end_steps, "run_dir": str(run_dir)}
+    if summary["finished"]:
+        write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
+    return summary
+
+
+def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:
+    bad = [part for part in ("critic", "actor") if not metrics.pop(f"training/finite_{part}")]
+    if bad:
+        kept = f"last good checkpoint: env step {last_good}" if last_good is not None else \
+            "no checkpoint had been saved yet"
+        raise NonFiniteError(f"non-finite {' and '.join(bad)} loss or parameters in the chunk ending "
+                             f"at env step {env_steps}; stopped without saving ({kept})")
+
+
+def final_line(summary: dict) -> str:
+    ret = summary["eval/episode_return"]
+    return (f"done: {summary['env_steps']} env steps in {summary['wall_s']:.1f} s "
+            f"(compile {summary['compile_s']:.1f} s), final eval return "
+            f"{'n/a' if ret is None else f'{ret:.2f}'}, run dir {summary['run_dir']}")

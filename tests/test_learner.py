@@ -1,0 +1,159 @@
+"""The KDAC update: Monte-Carlo target, gradient flow, learning on a fixed batch."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from kdac_jax import losses
+from kdac_jax.learner import make_learner, sample_mc_actions
+from kdac_jax.networks import make_networks
+from kdac_jax.replay_buffer import Transition
+
+from conftest import tiny_config
+
+OBS, ACT, B = 5, 3, 16
+
+
+def make_batch(key):
+    k = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k[0], (B, OBS)),
+                      action=jax.random.uniform(k[1], (B, ACT), minval=-1, maxval=1),
+                      reward=jax.random.normal(k[2], (B,)),
+                      next_obs=jax.random.normal(k[3], (B, OBS)),
+                      terminated=(jnp.arange(B) % 4 == 0).astype(jnp.float32))
+
+
+def tree_all(pred, tree):
+    return all(bool(pred(x)) for x in jax.tree.leaves(tree))
+
+
+@pytest.fixture
+def setup():
+    config = tiny_config(num_quantiles=8, mc_samples=4)
+    learner = make_learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    # make the target networks differ from the online ones, as they do after training starts
+    state = state.replace(
+        target_critic_params=jax.tree.map(lambda x: x * 0.9, state.critic_params),
+        target_actor_params=jax.tree.map(lambda x: x * 1.1, state.actor_params))
+    return config, learner, state, make_batch(jax.random.PRNGKey(1))
+
+
+def test_mc_actions_shape_noise_and_clip():
+    a = jnp.zeros((4, 2))
+    s = sample_mc_actions(jax.random.PRNGKey(0), a, 5000, 0.0, 0.1, True)
+    assert s.shape == (4, 5000, 2)
+    np.testing.assert_allclose(np.std(s), 0.1, rtol=0.05)
+    np.testing.assert_allclose(np.mean(s), 0.0, atol=0.01)
+    edge = sample_mc_actions(jax.random.PRNGKey(0), jnp.ones((4, 2)), 100, 0.0, 0.5, True)
+    assert float(edge.max()) == 1.0
+    unclipped = sample_mc_actions(jax.random.PRNGKey(0), jnp.ones((4, 2)), 100, 0.0, 0.5, False)
+    assert float(unclipped.max()) > 1.0
+
+
+def test_bellman_target_equals_per_sample_loop(setup):
+    """The vmapped Monte-Carlo target equals eq. 25 built from one critic call per sampled action."""
+    config, learner, state, batch = setup
+    actor, critic = make_networks(config, ACT)
+    key = jax.random.PRNGKey(3)
+    got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key)
+
+    key_s, key_next = jax.random.split(key)
+    mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean, std=config.mc_noise_std,
+              clip=True)
+    a_mc = sample_mc_actions(key_s, batch.action, **mc)
+    next_action = actor.apply(state.target_actor_params, batch.next_obs)
+    a_next_mc = sample_mc_actions(key_next, next_action, **mc)
+    q = lambda o, a: np.asarray(critic.apply(state.target_critic_params, o, a))
+    q_s_mc = np.stack([q(batch.obs, a_mc[:, j]) for j in range(config.mc_samples)], 1)
+    q_next_mc = np.stack([q(batch.next_obs, a_next_mc[:, j]) for j in range(config.mc_samples)], 1)
+    discount = config.discount * (1 - np.asarray(batch.terminated))
+    want = losses.kl_regularized_target(q(batch.obs, batch.action), q_s_mc, q_next_mc,
+                                        np.asarray(batch.reward), discount, config.eta)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_no_kl_ablation_target(setup):
+    config, _, state, batch = setup
+    learner = make_learner(dataclasses.replace(config, kl_regularization=False), OBS, ACT)
+    actor, critic = make_networks(config, ACT)
+    got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch,
+                                 jax.random.PRNGKey(0))
+    q_next = critic.apply(state.target_critic_params, batch.next_obs,
+                          actor.apply(state.target_actor_params, batch.next_obs))
+    want = losses.distributional_td_target(q_next, batch.reward,
+                                           config.discount * (1 - batch.terminated))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def test_critic_gradient_only_through_current_critic(setup):
+    _, learner, state, batch = setup
+    grads = jax.grad(lambda c, ta, tc: learner.critic_loss(c, ta, tc, batch, jax.random.PRNGKey(0),
+                                                           1)[0], argnums=(0, 1, 2))(
+        state.critic_params, state.target_actor_params, state.target_critic_params)
+    g_critic, g_target_actor, g_target_critic = grads
+    assert tree_all(lambda g: jnp.all(g == 0), g_target_actor)
+    assert tree_all(lambda g: jnp.all(g == 0), g_target_critic)
+    assert any(bool(jnp.any(g != 0)) for g in jax.tree.leaves(g_critic))
+
+
+def test_actor_gradient_only_through_actor(setup):
+    config, learner, state, batch = setup
+    g_actor, g_critic = jax.grad(learner.actor_loss, argnums=(0, 1), has_aux=True)(
+        state.actor_params, state.critic_params, batch.obs, 1)[0]
+    assert all(bool(jnp.any(g != 0)) for g in jax.tree.leaves(g_actor))
+
+    # The update leaves the critic exactly where the critic step alone puts it: the actor loss
+    # never moves psi, and the actor step uses the already updated critic.
+    key = jax.random.PRNGKey(5)
+    new_state, _ = jax.jit(learner.update)(state, batch, key, 1)
+    c_grads = jax.grad(lambda c: learner.critic_loss(c, state.target_actor_params,
+                                                     state.target_critic_params, batch, key, 1)[0])(
+        state.critic_params)
+    c_updates, _ = optax.adam(config.critic_lr).update(c_grads, state.critic_opt_state)
+    critic_params = optax.apply_updates(state.critic_params, c_updates)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                 new_state.critic_params, critic_params)
+    a_grads = jax.grad(lambda a: learner.actor_loss(a, critic_params, batch.obs, 1)[0])(
+        state.actor_params)
+    a_updates, _ = optax.adam(config.actor_lr).update(a_grads, state.actor_opt_state)
+    actor_params = optax.apply_updates(state.actor_params, a_updates)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                 new_state.actor_params, actor_params)
+    # Polyak: target <- xi * online + (1 - xi) * target
+    xi = config.target_smoothing
+    jax.tree.map(lambda t, o, old: np.testing.assert_allclose(t, xi * o + (1 - xi) * old, rtol=1e-5,
+                                                              atol=1e-7),
+                 new_state.target_critic_params, new_state.critic_params, state.target_critic_params)
+    assert int(new_state.grad_steps) == 1
+
+
+def test_update_decreases_critic_loss_on_fixed_batch(setup):
+    config, _, state, batch = setup
+    learner = make_learner(dataclasses.replace(config, critic_lr=1e-3), OBS, ACT)
+    update = jax.jit(learner.update)
+    key = jax.random.PRNGKey(7)
+    first = None
+    for _ in range(100):
+        state, metrics = update(state, batch, key, 1)
+        first = float(metrics["critic_loss"]) if first is None else first
+    assert float(metrics["critic_loss"]) < 0.5 * first
+    assert np.isfinite(float(metrics["actor_loss"]))
+
+
+def test_update_serves_changing_k_without_retrace(setup):
+    _, learner, state, batch = setup
+    traces = []
+
+    def counted(state, batch, key, k):
+        traces.append(1)
+        return learner.update(state, batch, key, k)
+
+    update = jax.jit(counted)
+    for k in range(0, 8):
+        state, _ = update(state, batch, jax.random.PRNGKey(k), jnp.int32(k))
+    assert len(traces) == 1
