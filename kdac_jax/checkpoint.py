@@ -32,7 +32,16 @@ def _manager(run_dir, keep: int | None = None, read_only: bool = False) -> ocp.C
 
 
 def _saved_tree(carry, with_buffer: bool):
-    return carry if with_buffer else carry.replace(buffer=None)
+    """What goes on disk: the carry, without the buffer if asked, and with zero-size arrays (MJX
+    keeps some, which Orbax cannot write) left out as empty nodes."""
+    tree = carry if with_buffer else carry.replace(buffer=None)
+    return jax.tree.map(lambda x: None if x.size == 0 else x, tree)
+
+
+def _fill_from_template(restored, template):
+    """Puts the template's values where the checkpoint holds an empty node."""
+    return jax.tree.map(lambda r, t: t if r is None else r, restored, template,
+                        is_leaf=lambda x: x is None)
 
 
 class Checkpointer:
@@ -89,7 +98,8 @@ def check_compatible(saved: config_lib.KDACConfig, requested: config_lib.KDACCon
 def restore(run_dir, template_carry, config, step: int | None = None):
     """Restores the carry saved at `step` (latest by default) into the structure of `template_carry`.
 
-    When the checkpoint holds no replay buffer, the template's (empty) buffer is kept.
+    Parts the checkpoint does not hold (the buffer, if not saved; zero-size arrays) come from the
+    template.
     """
     step = _require_step(run_dir, step)
     tree = _saved_tree(template_carry, config.checkpoint_buffer)
@@ -102,9 +112,7 @@ def restore(run_dir, template_carry, config, step: int | None = None):
         raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
     finally:
         manager.close()
-    if not config.checkpoint_buffer:
-        restored = restored.replace(buffer=template_carry.buffer)
-    return restored
+    return _fill_from_template(restored, template_carry)
 
 
 def _require_step(run_dir, step):

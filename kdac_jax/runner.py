@@ -10,7 +10,6 @@ import pathlib
 import time
 
 import jax
-import numpy as np
 import yaml
 from tqdm import tqdm
 
@@ -86,8 +85,6 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     """
     run_dir = pathlib.Path(run_dir)
     trainer = make_train(config)
-    checkpointer = checkpoint.Checkpointer(run_dir, config)
-    log = MetricsLog(run_dir)
     start = time.time()
     carry = trainer.init(jax.random.PRNGKey(config.seed))
     if resume:
@@ -95,6 +92,8 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
         _keep_metrics_up_to(run_dir, int(carry.env_steps))
     else:
         carry = trainer.warmup(carry)
+    checkpointer = checkpoint.Checkpointer(run_dir, config)
+    log = MetricsLog(run_dir)
 
     t0 = time.time()
     train_chunk = trainer.train_chunk.lower(carry).compile()
