@@ -1,0 +1,44 @@
+"""Shared helpers of the benchmark scripts: device facts, timing, JSON results."""
+
+import datetime
+import json
+import pathlib
+import platform
+import time
+
+import jax
+
+
+def device_info() -> dict:
+    device = jax.devices()[0]
+    import brax
+    import flax
+    import mujoco
+    return {"device": f"{device.platform}:{device.device_kind}", "num_devices": jax.device_count(),
+            "jax": jax.__version__, "flax": flax.__version__, "brax": brax.__version__,
+            "mujoco": mujoco.__version__, "python": platform.python_version(),
+            "date": datetime.date.today().isoformat()}
+
+
+def peak_memory_bytes():
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def timed_compile(jitted, *args):
+    """(compiled executable, seconds spent tracing and compiling)."""
+    t = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    return compiled, time.perf_counter() - t
+
+
+def block(tree):
+    return jax.block_until_ready(tree)
+
+
+def write_results(path, rows: list[dict], kind: str) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"kind": kind, **device_info(), "rows": rows}
+    path.write_text(json.dumps(payload, indent=2))
+    print(json.dumps(payload))

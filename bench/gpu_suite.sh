@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The GPU measurements of docs/BENCHMARKS.md, one section per argument (all by default), each with its
+# own time limit so one slow section cannot take the others down. Results: $OUT (or bench/results).
+#   bash bench/gpu_suite.sh env kdac_sac_64 kdac_sac_1024
+set -u
+out=${OUT:-bench/results}
+mkdir -p "$out"
+cd "$(dirname "$0")"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+run() { local name=$1 limit=$2; shift 2; echo "== $name"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
+sections=${*:-env kdac_sac_64 kdac_sac_1024}
+for s in $sections; do
+  case $s in
+    env) run env 240 env_throughput.py --envs ant,halfcheetah,walker2d --num_envs 64,1024,4096 --steps 200 ;;
+    env_ant) run env_ant 150 env_throughput.py --envs ant --num_envs 64,1024,4096 --steps 500 ;;
+    kdac_sac_64) run kdac_sac_64 200 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 15 ;;
+    kdac_sac_1024) run kdac_sac_1024 200 train_throughput.py --env ant --num_envs 1024 --updates_per_env_step 16 --chunk_env_steps 100 --seconds 15 --sac_epoch_vec_steps 100 ;;
+    *) echo "unknown section $s" ;;
+  esac
+done

@@ -1,0 +1,108 @@
+"""KDAC training throughput side by side with Brax's own SAC, same env / num_envs / batch / update ratio.
+
+  python bench/train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --out FILE
+Reports env steps/s and gradient updates/s in steady state (compile excluded, timed separately) and
+peak GPU memory. Brax SAC numbers are its own `training/sps` of an epoch after the compiling one.
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+
+from common import block, peak_memory_bytes, timed_compile, write_results
+from kdac_jax.config import make_config
+from kdac_jax.trainer import make_train
+
+
+def kdac(args) -> dict:
+    overrides = dict(env=args.env, num_envs=args.num_envs, total_steps=100_000_000,
+                     update_ratio=args.updates_per_env_step / args.num_envs,
+                     batch_size=args.batch_size, num_quantiles=args.num_quantiles,
+                     mc_samples=args.mc_samples, warmup_steps=args.warmup_steps,
+                     log_every=args.chunk_env_steps * args.num_envs)
+    config = make_config(overrides)
+    t = time.perf_counter()
+    trainer = make_train(config)
+    carry = block(trainer.warmup(trainer.init(jax.random.PRNGKey(0))))
+    warmup_s = time.perf_counter() - t
+    chunk, compile_s = timed_compile(trainer.train_chunk, carry)
+    carry, _ = block(chunk(carry))  # first run (allocations)
+    chunks, t = 0, time.perf_counter()
+    while chunks < 2 or time.perf_counter() - t < args.seconds:
+        carry, metrics = block(chunk(carry))
+        chunks += 1
+    run_s = time.perf_counter() - t
+    vec_steps = chunks * config.chunk_env_steps
+    return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs,
+            "updates_per_env_step": config.updates_per_env_step, "batch_size": args.batch_size,
+            "num_quantiles": args.num_quantiles, "mc_samples": args.mc_samples,
+            "compile_s": compile_s, "warmup_and_setup_s": warmup_s,
+            "env_steps_per_s": vec_steps * args.num_envs / run_s,
+            "updates_per_s": vec_steps * config.updates_per_env_step / run_s,
+            "critic_loss_finite": bool(jnp.isfinite(metrics["training/critic_loss"])),
+            "peak_memory_bytes": peak_memory_bytes()}
+
+
+def _shim_device_put_replicated():
+    """Brax 0.14.2 calls jax.device_put_replicated, which jax >= 0.10 removed (PEERS.md)."""
+    def device_put_replicated(x, devices):
+        return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices))), x)
+    jax.device_put_replicated = device_put_replicated
+
+
+def brax_sac(args) -> dict:
+    from brax import envs
+    from brax.training.agents.sac import train as sac
+
+    _shim_device_put_replicated()
+    epoch_env_steps = args.sac_epoch_vec_steps * args.num_envs
+    reports = []
+    t = time.perf_counter()
+    sac.train(environment=envs.get_environment(args.env, backend="mjx"),
+              num_timesteps=args.warmup_steps + 2 * epoch_env_steps, episode_length=1000,
+              num_envs=args.num_envs, num_eval_envs=16, learning_rate=3e-4, discounting=0.99,
+              batch_size=args.batch_size, num_evals=3, min_replay_size=args.warmup_steps,
+              max_replay_size=1_000_000, grad_updates_per_step=args.updates_per_env_step,
+              deterministic_eval=True, seed=0,
+              progress_fn=lambda step, m: reports.append((step, dict(m))))
+    wall_s = time.perf_counter() - t
+    sps = [float(m["training/sps"]) for _, m in reports if "training/sps" in m]
+    steady = sps[-1]
+    return {"algo": "brax_sac", "env": args.env, "num_envs": args.num_envs,
+            "updates_per_env_step": args.updates_per_env_step, "batch_size": args.batch_size,
+            "env_steps_per_s": steady,
+            "updates_per_s": steady / args.num_envs * args.updates_per_env_step,
+            "first_epoch_sps_with_compile": sps[0], "wall_s_total": wall_s,
+            "peak_memory_bytes": peak_memory_bytes()}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--env", default="ant")
+    parser.add_argument("--num_envs", type=int, default=64)
+    parser.add_argument("--updates_per_env_step", type=int, default=64,
+                        help="gradient updates per vectorised env step (num_envs = 1 per transition)")
+    parser.add_argument("--batch_size", type=int, default=256)
+    parser.add_argument("--num_quantiles", type=int, default=200)
+    parser.add_argument("--mc_samples", type=int, default=50)
+    parser.add_argument("--warmup_steps", type=int, default=10_000)
+    parser.add_argument("--chunk_env_steps", type=int, default=50, help="vectorised steps per chunk")
+    parser.add_argument("--seconds", type=float, default=20.0, help="steady-state timing budget")
+    parser.add_argument("--sac_epoch_vec_steps", type=int, default=200)
+    parser.add_argument("--algos", default="kdac,brax_sac")
+    parser.add_argument("--out", default="bench/results/train_throughput.json")
+    args = parser.parse_args()
+    rows = []
+    for algo in args.algos.split(","):
+        rows.append({"kdac": kdac, "brax_sac": brax_sac}[algo](args))
+        print(rows[-1], flush=True)
+    if len(rows) == 2:
+        rows.append({"algo": "ratio_kdac_over_sac",
+                     "env_steps_per_s": rows[0]["env_steps_per_s"] / rows[1]["env_steps_per_s"]})
+    write_results(args.out, rows, "train_throughput")
+
+
+if __name__ == "__main__":
+    main()
