@@ -1,0 +1,80 @@
+"""Config: presets, overrides, and one clear error per bad value, before anything compiles."""
+
+import pytest
+
+from kdac_jax.config import ConfigError, KDACConfig, load_yaml, make_config, parse_value
+
+from conftest import tiny_config
+
+
+def test_paper_presets():
+    ant = make_config({"env": "ant"})
+    assert (ant.eta, ant.k_start, ant.k_end, ant.k_decay) == (1.0, 0.1, 0.01, 0.4)
+    cheetah = make_config({"env": "halfcheetah"})
+    assert (cheetah.eta, cheetah.k_start, cheetah.k_end, cheetah.k_decay) == (0.5, 0.1, 0.01, 0.4)
+    walker = make_config({"env": "walker2d"})
+    assert (walker.eta, walker.k_start, walker.k_end, walker.k_decay) == (1.0, 0.2, 0.01, 0.1)
+    for c in (ant, cheetah, walker):  # Table II
+        assert (c.num_quantiles, c.mc_samples, c.mc_noise_std, c.batch_size) == (200, 50, 0.1, 256)
+        assert (c.actor_lr, c.critic_lr, c.discount, c.target_smoothing) == (3e-4, 3e-4, 0.99, 0.005)
+        assert (c.buffer_size, c.warmup_steps, c.actor_hidden) == (1_000_000, 10_000, (256, 256))
+        assert c.update_ratio == 1.0 and c.updates_per_env_step == c.num_envs
+
+
+def test_overrides_beat_presets_and_are_typed():
+    config = make_config({"env": "ant", "eta": 2.0, "num_envs": 16,
+                          "critic_hidden": parse_value("critic_hidden", "[8, 8]")})
+    assert config.eta == 2.0 and config.num_envs == 16 and config.critic_hidden == (8, 8)
+    assert parse_value("eta", "3") == 3.0 and isinstance(parse_value("eta", "3"), float)
+    assert parse_value("kl_regularization", "false") is False
+
+
+BAD = [
+    ({"num_quantiles": 0}, "num_quantiles=0 is invalid: must be a positive integer"),
+    ({"num_quantiles": -3}, "num_quantiles=-3"),
+    ({"k_start": 1.0}, r"k_start=1.0 is invalid: must be in \[0, 1\)"),
+    ({"k_start": -0.1}, "k_start=-0.1"),
+    ({"k_start": 0.01, "k_end": 0.1}, "k_end=0.1 is invalid: must be <= k_start=0.01"),
+    ({"k_decay": 0.0}, "k_decay=0.0 is invalid: must be > 0"),
+    ({"eta": 0.0}, "eta=0.0 is invalid: must be > 0"),
+    ({"eta": -1.0}, "eta=-1.0"),
+    ({"mc_samples": 0}, "mc_samples=0 is invalid"),
+    ({"batch_size": 0}, "batch_size=0 is invalid"),
+    ({"num_envs": 0}, "num_envs=0 is invalid"),
+    ({"total_steps": -5}, "total_steps=-5 is invalid"),
+    ({"batch_size": 512, "warmup_steps": 100}, "warmup_steps=100 is invalid: must be >= batch_size=512"),
+    ({"buffer_size": 16, "batch_size": 32}, "buffer_size=16 is invalid: must be >= batch_size=32"),
+    ({"update_ratio": 0.3}, "update_ratio=0.3 is invalid: update_ratio \\* num_envs"),
+    ({"discount": 1.5}, "discount=1.5"),
+    ({"num_quantiles": 2.5}, "num_quantiles=2.5 has the wrong type: expected int"),
+    ({"eta": "big"}, "eta='big' has the wrong type: expected float"),
+    ({"actor_hidden": (0, 4)}, "actor_hidden"),
+    ({"warmup_steps": 5000}, "warmup_steps=5000 is invalid: must be < total_steps=4000"),
+]
+
+
+@pytest.mark.parametrize("override,message", BAD)
+def test_bad_values_name_field_and_range(override, message):
+    with pytest.raises(ConfigError, match=message):
+        tiny_config(**override)
+
+
+def test_unknown_fields_and_yaml_keys_are_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config fields \\['etaa'\\]"):
+        make_config({"etaa": 1.0})
+    with pytest.raises(ConfigError, match="unknown config field 'etaa'"):
+        parse_value("etaa", "1")
+    path = tmp_path / "c.yaml"
+    path.write_text("env: ant\nnum_quantile: 10\n")
+    with pytest.raises(ConfigError, match="unknown keys \\['num_quantile'\\]"):
+        load_yaml(path)
+    path.write_text("env: [ant\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_yaml(path)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_yaml(tmp_path / "missing.yaml")
+
+
+def test_config_is_frozen():
+    with pytest.raises(Exception):
+        KDACConfig().eta = 3.0

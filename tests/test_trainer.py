@@ -1,0 +1,77 @@
+"""The fused trainer on the cheap point_mass task: learning, no re-trace, counters, K schedule."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kdac_jax.envs import make_vector_env
+from kdac_jax.trainer import make_train
+
+from conftest import tiny_config
+
+
+def random_policy_return(config, episodes=64):
+    """Mean return of uniform random actions, scored like the evaluator (until termination)."""
+    venv = make_vector_env(dataclasses.replace(config, num_envs=episodes))
+    state = venv.reset(jax.random.PRNGKey(123))
+    alive, total, key = np.ones(episodes), np.zeros(episodes), jax.random.PRNGKey(5)
+    brax_state = state.brax_state
+    step = jax.jit(jax.vmap(venv.env.step))
+    for _ in range(config.episode_length):
+        key, sub = jax.random.split(key)
+        brax_state = step(brax_state, jax.random.uniform(sub, (episodes, 2), minval=-1, maxval=1))
+        total += alive * np.asarray(brax_state.reward)
+        alive *= 1.0 - np.asarray(brax_state.done)
+    return total.mean()
+
+
+def test_learns_point_mass_far_above_random_policy():
+    config = tiny_config(num_envs=8, total_steps=12_000, warmup_steps=1000, batch_size=64,
+                         actor_hidden=(64, 64), critic_hidden=(64, 64), num_quantiles=16,
+                         mc_samples=8, log_every=1000, buffer_size=12_000, eval_episodes=16)
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    assert int(carry.env_steps) == 1000 and int(carry.buffer.size) == 1000
+    assert int(carry.train_state.grad_steps) == 0
+    for _ in range(11):
+        carry, metrics = trainer.train_chunk(carry)
+    assert int(metrics["env_steps"]) == 12_000
+    assert int(carry.train_state.grad_steps) == 11 * config.chunk_env_steps * config.updates_per_env_step
+    result = trainer.evaluate(carry, jax.random.PRNGKey(9))
+    random_return = random_policy_return(config)
+    # optimum is about 45 (reach the origin in ~10 of 50 steps); random actions score about 5
+    assert float(result["eval/episode_return"]) > random_return + 20.0, (result, random_return)
+    assert trainer.trace_counts["train_chunk"] == 1  # no recompilation after the first chunk
+    assert trainer.trace_counts["warmup"] == 1
+
+
+def test_chunk_metrics_and_k_schedule():
+    config = tiny_config(total_steps=4000, warmup_steps=200, k_start=0.5, k_end=0.125, k_decay=0.5)
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    ks = []
+    for _ in range(9):
+        carry, metrics = trainer.train_chunk(carry)
+        for key in ("training/critic_loss", "training/actor_loss", "training/q_clip"):
+            assert np.isfinite(float(metrics[key]))
+        assert bool(metrics["training/finite_critic"]) and bool(metrics["training/finite_actor"])
+        ks.append(int(metrics["training/num_clipped"]))
+    # N = 8: K falls from floor(0.5 * 8) = 4 toward floor(0.125 * 8) = 1 within T * d_decay = 2000 steps
+    assert ks[0] <= 4 and ks[-1] == 1 and all(a >= b for a, b in zip(ks, ks[1:]))
+    assert trainer.trace_counts["train_chunk"] == 1
+
+
+def test_acting_uses_target_actor():
+    """Algorithm 1: a_t = pi(s_t; phi-). Different online params leave the stored actions unchanged."""
+    config = tiny_config()
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    scrambled = carry.replace(train_state=carry.train_state.replace(
+        actor_params=jax.tree.map(lambda x: x + 3.0, carry.train_state.actor_params)))
+    index = int(carry.buffer.insert_index)
+    a, _ = trainer.train_chunk(jax.tree.map(jnp.copy, carry))
+    b, _ = trainer.train_chunk(scrambled)
+    np.testing.assert_array_equal(a.buffer.data.action[index:index + config.num_envs],
+                                  b.buffer.data.action[index:index + config.num_envs])
