@@ -105,7 +105,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     env_steps = int(carry.env_steps)
     bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
                dynamic_ncols=True, desc=run_dir.name)
-    last_eval, chunks, record = None, 0, {}
+    last_eval, chunks, record, saved_at = None, 0, {}, env_steps
     try:
         while env_steps < end_steps and (max_chunks is None or chunks < max_chunks):
             t = time.time()
@@ -124,11 +124,13 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
                 last_eval = float(metrics["eval/episode_return"])
             record = log.write(env_steps, metrics)
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
-                checkpointer.save(carry)
+                saved_at = checkpointer.save(carry)
             bar.update(env_steps - before)
             bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
                             ups=f"{metrics['training/updates_per_s']:.0f}",
                             eval=f"{last_eval:.1f}" if last_eval is not None else "-")
+        if saved_at != env_steps:  # stopped early (max_chunks): keep where it got to
+            saved_at = checkpointer.save(carry)
     except KeyboardInterrupt:
         step = checkpointer.save(carry)
         bar.write(f"interrupted: saved checkpoint at env step {step} in {run_dir}")
