@@ -1,0 +1,44 @@
+"""One short real-MJX run per paper environment: few envs, few steps, tiny nets; shapes and finite metrics."""
+
+import jax
+import numpy as np
+import pytest
+
+from kdac_jax import checkpoint
+from kdac_jax.trainer import make_train
+
+from conftest import tiny_config
+
+SIZES = {"ant": (27, 8), "halfcheetah": (17, 6), "walker2d": (17, 6)}
+
+
+@pytest.mark.parametrize("env", sorted(SIZES))
+def test_mjx_env_trains_and_checkpoints(env, tmp_path):
+    config = tiny_config(env=env, backend="mjx", num_envs=2, total_steps=100, warmup_steps=40,
+                         batch_size=16, episode_length=30, actor_hidden=(16,), critic_hidden=(16,),
+                         num_quantiles=4, mc_samples=2, update_ratio=0.5, log_every=20,
+                         eval_episodes=2, buffer_size=100)
+    trainer = make_train(config)
+    obs_size, action_size = SIZES[env]
+    assert (trainer.venv.obs_size, trainer.venv.action_size) == (obs_size, action_size)
+    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    assert carry.buffer.data.obs.shape == (100, obs_size)
+    assert carry.buffer.data.action.shape == (100, action_size)
+    for _ in range(3):
+        carry, metrics = trainer.train_chunk(carry)
+    assert int(metrics["env_steps"]) == 40 + 3 * 20
+    for key in ("training/critic_loss", "training/actor_loss", "training/q_clip"):
+        assert np.isfinite(float(metrics[key])), key
+    assert trainer.trace_counts["train_chunk"] == 1
+    stored = np.asarray(carry.buffer.data.next_obs[: int(carry.buffer.size)])
+    assert np.all(np.isfinite(stored))
+    result = trainer.evaluate(carry, jax.random.PRNGKey(1))
+    assert np.isfinite(float(result["eval/episode_return"]))
+    assert 1 <= float(result["eval/episode_length"]) <= 30
+    # the MJX state (with its zero-size arrays) survives a checkpoint round trip
+    saver = checkpoint.Checkpointer(tmp_path, config)
+    saver.save(carry)
+    saver.close()
+    restored = checkpoint.restore(tmp_path, trainer.init(jax.random.PRNGKey(5)), config)
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), restored, carry)
+    assert all(jax.tree.leaves(same))
