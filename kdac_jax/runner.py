@@ -7,6 +7,9 @@ a resumed run repeats exactly what an uninterrupted one does.
 import json
 import os
 import pathlib
+import signal
+import sys
+import threading
 import time
 
 import jax
@@ -106,8 +109,10 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
                dynamic_ncols=True, desc=run_dir.name)
     last_eval, chunks, record, saved_at = None, 0, {}, env_steps
+    interrupt = _StopOnSigint()
     try:
-        while env_steps < end_steps and (max_chunks is None or chunks < max_chunks):
+        while (env_steps < end_steps and (max_chunks is None or chunks < max_chunks)
+               and not interrupt.requested):
             t = time.time()
             carry, metrics = train_chunk(carry)
             metrics = jax.device_get(metrics)
@@ -129,16 +134,17 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
             bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
                             ups=f"{metrics['training/updates_per_s']:.0f}",
                             eval=f"{last_eval:.1f}" if last_eval is not None else "-")
-        if saved_at != env_steps:  # stopped early (max_chunks): keep where it got to
+        if saved_at != env_steps:  # stopped early (Ctrl-C, max_chunks): keep where it got to
             saved_at = checkpointer.save(carry)
-    except KeyboardInterrupt:
-        step = checkpointer.save(carry)
-        bar.write(f"interrupted: saved checkpoint at env step {step} in {run_dir}")
-        raise
     finally:
+        interrupt.restore()
         bar.close()
         log.close()
         checkpointer.close()
+    if interrupt.requested:
+        tqdm.write(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}",
+                   file=sys.stderr)
+        raise KeyboardInterrupt
 
     summary = {"env_steps": env_steps, "wall_s": time.time() - start, "compile_s": compile_s,
                "eval/episode_return": record.get("eval/episode_return"),
@@ -146,6 +152,25 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     if summary["finished"]:
         write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+class _StopOnSigint:
+    """The first Ctrl-C asks the loop to stop after the current chunk (logged and checkpointed);
+    a second one interrupts at once."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        self.requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def restore(self):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:

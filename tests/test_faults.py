@@ -1,0 +1,85 @@
+"""NaN/Inf guard and Ctrl-C: stop with a clear message, keep the last good checkpoint."""
+
+import dataclasses
+import json
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from kdac_jax import checkpoint, cli, runner
+from kdac_jax.metrics_log import read_metrics
+from kdac_jax.trainer import make_train
+
+from conftest import tiny_config
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def nan_injecting_make_train(from_env_steps: int, part: str):
+    """make_train whose compiled chunk first turns the critic's (or actor's) parameters to NaN once the
+    carry has reached `from_env_steps`: the trainer's own finiteness check must catch it."""
+
+    def make(config):
+        trainer = make_train(config)
+        field = f"{part}_params"
+
+        def poisoned_chunk(carry):
+            bad = carry.env_steps >= from_env_steps
+            params = jax.tree.map(lambda x: jnp.where(bad, jnp.nan, x),
+                                  getattr(carry.train_state, field))
+            carry = carry.replace(train_state=carry.train_state.replace(**{field: params}))
+            return trainer.train_chunk.__wrapped__(carry)
+
+        return dataclasses.replace(trainer, train_chunk=jax.jit(poisoned_chunk))
+
+    return make
+
+
+@pytest.mark.parametrize("part", ["critic", "actor"])
+def test_nan_stops_run_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, part):
+    config = tiny_config(output_dir=str(tmp_path), run_name="nan", checkpoint_every=400)
+    run_dir = runner.new_run_dir(config)
+    monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(800, part))
+    with pytest.raises(runner.NonFiniteError,
+                       match=f"non-finite .*{part} .* env step 1000; .*last good checkpoint: env step 800"):
+        runner.train(config, run_dir, progress=False)
+    assert checkpoint.latest_step(run_dir) == 800
+    assert read_metrics(run_dir)[-1]["env_steps"] == 800  # the bad chunk is not logged
+    restored = checkpoint.restore(run_dir, make_train(config).init(jax.random.PRNGKey(0)), config)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(restored.train_state))
+
+
+def test_cli_exits_nonzero_on_nan(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(400, "critic"))
+    args = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "1000", "--warmup_steps", "200",
+            "--batch_size", "32", "--num_quantiles", "4", "--mc_samples", "2", "--update_ratio", "0.25",
+            "--log_every", "200", "--buffer_size", "1000", "--output_dir", str(tmp_path), "--no_progress"]
+    assert cli.main(args) == cli.EXIT_DIVERGED
+    err = capsys.readouterr().err
+    assert "error: non-finite critic" in err and "env step 600" in err
+
+
+def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
+    args = [sys.executable, str(ROOT / "train.py"), "--env", "point_mass", "--num_envs", "4",
+            "--total_steps", "200000", "--warmup_steps", "200", "--batch_size", "32",
+            "--num_quantiles", "4", "--mc_samples", "2", "--update_ratio", "0.25",
+            "--log_every", "200", "--checkpoint_every", "100000", "--buffer_size", "1000",
+            "--output_dir", str(tmp_path), "--run_name", "c", "--no_progress"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = tmp_path / "c" / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (metrics.exists() and len(metrics.read_text().splitlines()) >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert "interrupted: saved checkpoint at env step" in err and "Traceback" not in err
+    step = checkpoint.latest_step(tmp_path / "c")
+    assert step is not None and step >= 600
+    assert step == json.loads(metrics.read_text().splitlines()[-1])["env_steps"]
