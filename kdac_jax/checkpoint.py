@@ -27,7 +27,8 @@ def checkpoint_dir(run_dir) -> pathlib.Path:
 
 def _manager(run_dir, keep: int | None = None, read_only: bool = False) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only,
-                                           enable_async_checkpointing=False, read_only=read_only)
+                                           enable_async_checkpointing=False, read_only=read_only,
+                                           cleanup_tmp_directories=not read_only)
     return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options)
 
 

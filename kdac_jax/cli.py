@@ -40,7 +40,11 @@ def parse_overrides(args) -> dict:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from absl import logging as absl_logging
+
     from kdac_jax import checkpoint, envs, runner  # heavy imports after --help and flag errors
+
+    absl_logging.set_verbosity(absl_logging.ERROR)  # Orbax's info/warning chatter
 
     try:
         overrides = parse_overrides(args)
@@ -61,6 +65,9 @@ def main(argv=None) -> int:
     try:
         summary = runner.train(config, run_dir, resume=bool(args.resume),
                                progress=not args.no_progress)
+    except checkpoint.CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except runner.NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_DIVERGED

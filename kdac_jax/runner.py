@@ -59,10 +59,12 @@ def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     run_dir = pathlib.Path(run_dir)
     if not (run_dir / "config.yaml").is_file():
         raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
-    saved = checkpoint.load_config(run_dir)
+    if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
+        saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml"))
+    else:
+        saved = checkpoint.load_config(run_dir)
     requested = config_lib.from_dict({**config_lib.to_dict(saved), **overrides})
     checkpoint.check_compatible(saved, requested)
-    write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(requested)))
     return requested
 
 
@@ -90,8 +92,12 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     trainer = make_train(config)
     start = time.time()
     carry = trainer.init(jax.random.PRNGKey(config.seed))
-    if resume:
+    if resume and checkpoint.latest_step(run_dir) is None:
+        resume = False  # no checkpoint yet: the run restarts from scratch
+        _keep_metrics_up_to(run_dir, 0)
+    if resume:  # nothing in run_dir changes unless the restore succeeds
         carry = checkpoint.restore(run_dir, carry, config)
+        write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
         _keep_metrics_up_to(run_dir, int(carry.env_steps))
     else:
         carry = trainer.warmup(carry)

@@ -1,11 +1,10 @@
-"""`python train.py`: --help, overrides, bad input (one line, exit code != 0, nothing overwritten)."""
+"""`python train.py`: --help, overrides and the files of a run (bad input: test_bad_input_catalogue)."""
 
 import json
 import pathlib
 import subprocess
 import sys
 
-import pytest
 import yaml
 
 from kdac_jax import cli
@@ -49,51 +48,6 @@ def test_tiny_run_writes_config_logs_checkpoints_and_summary(tmp_path):
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["400", "600"]
     assert json.loads((run / "summary.json").read_text())["finished"] is True
-
-
-@pytest.mark.parametrize("args,message", [
-    (["--env", "antt"], "env='antt' is unknown; available:"),
-    (["--etaa", "1"], "unrecognized arguments: --etaa"),
-    (["--num_envs", "0"], "num_envs=0 is invalid: must be a positive integer"),
-    (["--total_steps", "-1"], "total_steps=-1 is invalid"),
-    (["--batch_size", "-2"], "batch_size=-2 is invalid"),
-    (["--batch_size", "512"], "warmup_steps=200 is invalid: must be >= batch_size=512"),
-    (["--num_quantiles", "ten"], "num_quantiles='ten' has the wrong type"),
-    (["--k_start", "0.01", "--k_end", "0.2"], "k_end=0.2 is invalid: must be <= k_start=0.01"),
-    (["--resume", "/nonexistent/run"], "no run there"),
-])
-def test_bad_input_is_one_line_error(tmp_path, args, message):
-    proc = run_cli(*TINY_FLAGS, "--output_dir", str(tmp_path), *args)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    assert message in proc.stderr, proc.stderr
-    assert not any(tmp_path.iterdir())  # nothing created
-
-
-def test_config_file_with_unknown_key_is_error(tmp_path):
-    bad = tmp_path / "bad.yaml"
-    bad.write_text("eta: 1.0\nk_strat: 0.1\n")
-    proc = run_cli(*TINY_FLAGS, "--output_dir", str(tmp_path / "out"), "--config", str(bad))
-    assert proc.returncode == 2 and "unknown keys ['k_strat']" in proc.stderr
-
-
-def test_existing_run_dir_is_refused_and_left_untouched(tmp_path):
-    run = tmp_path / "r"
-    run.mkdir()
-    (run / "config.yaml").write_text("env: ant\n")
-    (run / "metrics.jsonl").write_text('{"env_steps": 1}\n')
-    before = {p.name: p.read_bytes() for p in run.iterdir()}
-    proc = run_cli(*TINY_FLAGS, "--output_dir", str(tmp_path), "--run_name", "r")
-    assert proc.returncode == 2 and "already holds a run" in proc.stderr
-    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
-
-
-def test_unwritable_output_dir(tmp_path):
-    blocker = tmp_path / "a_file"
-    blocker.write_text("not a directory")
-    proc = run_cli(*TINY_FLAGS, "--output_dir", str(blocker / "runs"))
-    assert proc.returncode == 2 and "cannot write run directory" in proc.stderr
-    assert "Traceback" not in proc.stderr and blocker.read_text() == "not a directory"
 
 
 def test_in_process_main_matches_cli_contract(tmp_path, capsys):

@@ -10,6 +10,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from kdac_jax import checkpoint, cli, runner
@@ -83,3 +84,55 @@ def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
     step = checkpoint.latest_step(tmp_path / "c")
     assert step is not None and step >= 600
     assert step == json.loads(metrics.read_text().splitlines()[-1])["env_steps"]
+
+
+KILL_FLAGS = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "6000", "--warmup_steps", "200",
+              "--batch_size", "32", "--episode_length", "20", "--actor_hidden", "[16]",
+              "--critic_hidden", "[16]", "--num_quantiles", "4", "--mc_samples", "2",
+              "--update_ratio", "0.5", "--log_every", "200", "--eval_every", "1000",
+              "--eval_episodes", "2", "--buffer_size", "2000", "--checkpoint_every", "200",
+              "--no_progress"]
+
+
+def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
+    """SIGKILL at random moments (checkpoints are saved every chunk, so many kills land mid-save),
+    resume after each; the final state and logs equal a run that was never interrupted."""
+    import random
+
+    from kdac_jax import config as config_lib
+
+    rng = random.Random(0)
+    run_dir, metrics = tmp_path / "k", tmp_path / "k" / "metrics.jsonl"
+    records = lambda: len(metrics.read_text().splitlines()) if metrics.exists() else 0
+    kills = 0
+    while kills < 10:
+        args = ["--resume", str(run_dir)] if run_dir.exists() else [
+            *KILL_FLAGS, "--output_dir", str(tmp_path), "--run_name", "k"]
+        proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        start, deadline = records(), time.time() + 120
+        while proc.poll() is None and records() <= start and time.time() < deadline:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))
+        if proc.poll() is not None:
+            break  # finished before this kill
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate()
+        kills += 1
+    assert kills == 10, "the run finished before ten kills; make it longer"
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+
+    config = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml"))
+    reference_dir = runner.new_run_dir(dataclasses.replace(config, run_name="ref"))
+    runner.train(dataclasses.replace(config, run_name="ref"), reference_dir, progress=False)
+    template = make_train(config).init(jax.random.PRNGKey(0))
+    killed = checkpoint.restore(run_dir, template, config)
+    reference = checkpoint.restore(reference_dir, template, config)
+    assert int(killed.env_steps) == config.total_steps
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), killed, reference)
+    assert all(jax.tree.leaves(same))
+    timing = ("training/sps", "training/updates_per_s", "training/compile_s")
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in timing} for r in rs]
+    assert strip(read_metrics(run_dir)) == strip(read_metrics(reference_dir))

@@ -1,0 +1,119 @@
+"""The catalogue of bad inputs: each is a one-line `error: ...` on stderr, exit code 2, no traceback,
+and every file that already existed is left byte-for-byte as it was."""
+
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+BASE = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "600", "--warmup_steps", "200",
+        "--batch_size", "32", "--episode_length", "20", "--actor_hidden", "[16]",
+        "--critic_hidden", "[16]", "--num_quantiles", "4", "--mc_samples", "2",
+        "--update_ratio", "0.25", "--log_every", "200", "--eval_episodes", "2",
+        "--buffer_size", "1000", "--checkpoint_every", "200", "--no_progress"]
+
+
+def run(args, cwd=ROOT):
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+
+
+def snapshot(folder: pathlib.Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("good")
+    proc = run([*BASE, "--output_dir", str(out), "--run_name", "run"])
+    assert proc.returncode == 0, proc.stderr
+    return out / "run"
+
+
+def corrupt(run_dir: pathlib.Path, how: str):
+    latest = max((p for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()),
+                 key=lambda p: int(p.name))
+    for path in (latest / "state").rglob("*"):
+        if path.is_file() and path.stat().st_size > 16:
+            data = path.read_bytes()
+            path.write_bytes(data[: len(data) // 2] if how == "truncate" else b"\x00" * len(data))
+
+
+def write(path: pathlib.Path, text: str) -> pathlib.Path:
+    path.write_text(text)
+    return path
+
+
+# (id, extra args or a function of the case's folder returning them, expected message)
+CASES = [
+    ("unknown_env", ["--env", "antt"], "env='antt' is unknown; available: ant,"),
+    ("unknown_flag", ["--etaa", "1"], "unrecognized arguments: --etaa"),
+    ("misspelt_flag", ["--num_env", "4"], "unrecognized arguments: --num_env"),
+    ("unknown_yaml_key", lambda d: ["--config", str(write(d / "c.yaml", "k_strat: 0.1\n"))],
+     "unknown keys ['k_strat']"),
+    ("invalid_yaml", lambda d: ["--config", str(write(d / "c.yaml", "eta: [1\n"))], "not valid YAML"),
+    ("missing_config_file", lambda d: ["--config", str(d / "nope.yaml")], "does not exist"),
+    ("wrong_type_int", ["--num_quantiles", "ten"], "num_quantiles='ten' has the wrong type: expected int"),
+    ("wrong_type_float", ["--eta", "big"], "eta='big' has the wrong type: expected float"),
+    ("wrong_type_list", ["--actor_hidden", "[a, b]"], "actor_hidden=('a', 'b') has the wrong type"),
+    ("wrong_type_bool", ["--kl_regularization", "maybe"], "kl_regularization='maybe' has the wrong type"),
+    ("zero_num_envs", ["--num_envs", "0"], "num_envs=0 is invalid: must be a positive integer"),
+    ("negative_total_steps", ["--total_steps", "-1"], "total_steps=-1 is invalid"),
+    ("zero_batch", ["--batch_size", "0"], "batch_size=0 is invalid"),
+    ("zero_quantiles", ["--num_quantiles", "0"], "num_quantiles=0 is invalid"),
+    ("k_start_below_k_end", ["--k_start", "0.01", "--k_end", "0.2"], "must be <= k_start=0.01"),
+    ("k_equals_n", ["--k_start", "1.0"], "k_start=1.0 is invalid: must be in [0, 1)"),
+    ("zero_eta", ["--eta", "0"], "eta=0.0 is invalid: must be > 0"),
+    ("negative_eta", ["--eta", "-2"], "eta=-2.0 is invalid: must be > 0"),
+    ("zero_mc_samples", ["--mc_samples", "0"], "mc_samples=0 is invalid"),
+    ("batch_over_buffer", ["--batch_size", "64", "--buffer_size", "32"],
+     "buffer_size=32 is invalid: must be >= batch_size=64"),
+    ("batch_over_warmup", ["--batch_size", "512"], "warmup_steps=200 is invalid: must be >= batch_size=512"),
+    ("fractional_updates", ["--update_ratio", "0.3"], "update_ratio=0.3 is invalid"),
+    ("discount_above_one", ["--discount", "1.5"], "discount=1.5 is invalid"),
+    ("resume_missing_dir", lambda d: ["--resume", str(d / "no_such_run")], "no run there"),
+    ("resume_dir_without_config", lambda d: (d.joinpath("empty").mkdir(), ["--resume", str(d / "empty")])[-1],
+     "no run there (config.yaml missing)"),
+    ("resume_with_bad_saved_config",
+     lambda d: (d.joinpath("odd").mkdir(), write(d / "odd" / "config.yaml", "etaa: 1\n"),
+                ["--resume", str(d / "odd")])[-1], "has unknown keys ['etaa']"),
+    ("resume_with_config_file", lambda d: ["--resume", str(d / "run"), "--config", "x.yaml"],
+     "--config cannot be combined with --resume"),
+    ("resume_incompatible", lambda d: ["--resume", str(d / "run"), "--num_quantiles", "8"],
+     "cannot resume: the checkpoint was made with a different num_quantiles (4 -> 8)"),
+    ("resume_corrupt", lambda d: (corrupt(d / "run", "zero"), ["--resume", str(d / "run")])[-1],
+     "cannot be restored"),
+    ("resume_truncated", lambda d: (corrupt(d / "run", "truncate"), ["--resume", str(d / "run")])[-1],
+     "cannot be restored"),
+    ("output_dir_not_writable", lambda d: ["--output_dir", str(write(d / "f", "x") / "runs")],
+     "cannot write run directory"),
+    ("output_dir_holds_run", lambda d: ["--output_dir", str(d), "--run_name", "run"],
+     "already holds a run"),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input(case, finished_run, tmp_path):
+    _, extra, message = case
+    shutil.copytree(finished_run, tmp_path / "run")  # every case starts with a finished run beside it
+    args = extra(tmp_path) if callable(extra) else extra
+    before = snapshot(tmp_path)
+    if "--resume" in args:
+        proc = run(args)
+    elif "--output_dir" in args:
+        proc = run([*BASE, *args])
+    else:
+        proc = run([*BASE, "--output_dir", str(tmp_path / "new"), *args])
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert snapshot(tmp_path) == before  # nothing written, nothing changed
+    assert not (tmp_path / "new").exists()
+
+
+def test_catalogue_has_at_least_20_cases():
+    assert len(CASES) >= 20
