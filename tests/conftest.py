@@ -16,3 +16,17 @@ TINY = dict(env="point_mass", num_envs=4, total_steps=4000, episode_length=50,
 def tiny_config(**overrides) -> KDACConfig:
     """Tiny sizes that compile and run in seconds on a CPU."""
     return KDACConfig(**{**TINY, **overrides}).validate()
+
+
+def cli_flags(**overrides) -> list[str]:
+    """`train.py` flags for the tiny config (with overrides), progress bar off."""
+    def text(value):
+        if isinstance(value, bool):
+            return str(value).lower()
+        if isinstance(value, tuple):
+            return "[" + ", ".join(map(str, value)) + "]"
+        return str(value)
+
+    values = {**TINY, **overrides}
+    return [item for name, value in values.items() for item in (f"--{name}", text(value))] + [
+        "--no_progress"]

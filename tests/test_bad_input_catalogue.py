@@ -8,12 +8,12 @@ import sys
 
 import pytest
 
+from conftest import cli_flags
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-BASE = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "600", "--warmup_steps", "200",
-        "--batch_size", "32", "--episode_length", "20", "--actor_hidden", "[16]",
-        "--critic_hidden", "[16]", "--num_quantiles", "4", "--mc_samples", "2",
-        "--update_ratio", "0.25", "--log_every", "200", "--eval_episodes", "2",
-        "--buffer_size", "1000", "--checkpoint_every", "200", "--no_progress"]
+BASE = cli_flags(total_steps=600, episode_length=20, actor_hidden=(16,), critic_hidden=(16,),
+                 num_quantiles=4, mc_samples=2, update_ratio=0.25, eval_episodes=2,
+                 buffer_size=1000, checkpoint_every=200)
 
 
 def run(args, cwd=ROOT):

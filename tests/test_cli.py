@@ -10,13 +10,12 @@ import yaml
 from kdac_jax import cli
 from kdac_jax.config import field_names
 
+from conftest import cli_flags
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-TINY_FLAGS = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "600", "--warmup_steps", "200",
-              "--batch_size", "32", "--episode_length", "20", "--actor_hidden", "[16]",
-              "--critic_hidden", "[16]", "--num_quantiles", "4", "--mc_samples", "2",
-              "--update_ratio", "0.25", "--log_every", "200", "--eval_every", "400",
-              "--eval_episodes", "2", "--buffer_size", "1000", "--checkpoint_every", "200",
-              "--no_progress"]
+TINY_FLAGS = cli_flags(total_steps=600, episode_length=20, actor_hidden=(16,), critic_hidden=(16,),
+                       num_quantiles=4, mc_samples=2, update_ratio=0.25, eval_every=400,
+                       eval_episodes=2, buffer_size=1000, checkpoint_every=200)
 
 
 def run_cli(*args, cwd=ROOT):

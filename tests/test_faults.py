@@ -17,7 +17,7 @@ from kdac_jax import checkpoint, cli, runner
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import make_train
 
-from conftest import tiny_config
+from conftest import cli_flags, tiny_config
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -58,20 +58,17 @@ def test_nan_stops_run_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, par
 
 def test_cli_exits_nonzero_on_nan(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(400, "critic"))
-    args = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "1000", "--warmup_steps", "200",
-            "--batch_size", "32", "--num_quantiles", "4", "--mc_samples", "2", "--update_ratio", "0.25",
-            "--log_every", "200", "--buffer_size", "1000", "--output_dir", str(tmp_path), "--no_progress"]
+    args = [*cli_flags(total_steps=1000, num_quantiles=4, mc_samples=2, update_ratio=0.25,
+                       buffer_size=1000), "--output_dir", str(tmp_path)]
     assert cli.main(args) == cli.EXIT_DIVERGED
     err = capsys.readouterr().err
     assert "error: non-finite critic" in err and "env step 600" in err
 
 
 def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
-    args = [sys.executable, str(ROOT / "train.py"), "--env", "point_mass", "--num_envs", "4",
-            "--total_steps", "200000", "--warmup_steps", "200", "--batch_size", "32",
-            "--num_quantiles", "4", "--mc_samples", "2", "--update_ratio", "0.25",
-            "--log_every", "200", "--checkpoint_every", "100000", "--buffer_size", "1000",
-            "--output_dir", str(tmp_path), "--run_name", "c", "--no_progress"]
+    args = [sys.executable, str(ROOT / "train.py"), *cli_flags(
+        total_steps=200000, num_quantiles=4, mc_samples=2, update_ratio=0.25, buffer_size=1000,
+        checkpoint_every=100000), "--output_dir", str(tmp_path), "--run_name", "c"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = tmp_path / "c" / "metrics.jsonl"
     deadline = time.time() + 120
@@ -86,12 +83,9 @@ def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
     assert step == json.loads(metrics.read_text().splitlines()[-1])["env_steps"]
 
 
-KILL_FLAGS = ["--env", "point_mass", "--num_envs", "4", "--total_steps", "6000", "--warmup_steps", "200",
-              "--batch_size", "32", "--episode_length", "20", "--actor_hidden", "[16]",
-              "--critic_hidden", "[16]", "--num_quantiles", "4", "--mc_samples", "2",
-              "--update_ratio", "0.5", "--log_every", "200", "--eval_every", "1000",
-              "--eval_episodes", "2", "--buffer_size", "2000", "--checkpoint_every", "200",
-              "--no_progress"]
+KILL_FLAGS = cli_flags(total_steps=6000, episode_length=20, actor_hidden=(16,), critic_hidden=(16,),
+                       num_quantiles=4, mc_samples=2, update_ratio=0.5, eval_episodes=2,
+                       buffer_size=2000, checkpoint_every=200)
 
 
 def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
