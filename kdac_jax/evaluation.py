@@ -1,35 +1,88 @@
-"""Deterministic evaluation: several full episodes in parallel, each scored until it first ends."""
+"""Deterministic evaluation: several full episodes in parallel, each scored until it first ends, and the
+overestimation measurement of the paper's Fig. 4: the critic's Q_clip(s, a) at the visited
+state-actions against the discounted return the policy actually obtained from them."""
 
+import chex
 import jax
 import jax.numpy as jnp
 
 from kdac_jax.envs import VectorEnv
 
+# A return measured from a state fewer than log(tol)/log(gamma) steps before the time limit misses
+# more than this fraction of its discount weight; such states are left out of the bias measurement.
+TRUNCATION_TOLERANCE = 0.01
 
-def make_evaluator(venv: VectorEnv, policy):
-    """Returns pure `evaluate(actor_params, key) -> metrics` over venv.num_envs episodes.
 
-    Each episode runs from a fresh reset for at most venv.episode_length steps with the deterministic
-    policy; rewards count until the episode terminates.
+def discounted_returns(rewards, alive, discount):
+    """G_t = alive_t * (r_t + discount * G_{t+1}), G_T = 0, per column.
+
+    Args:
+      rewards: [T, E] reward of step t.
+      alive: [T, E] 1.0 while the episode has not ended before step t (its reward counts).
+      discount: gamma.
+    Returns:
+      [T, E] discounted return from each step to the end of its episode (or of the rollout).
+    """
+    chex.assert_rank([rewards, alive], 2)
+    chex.assert_equal_shape([rewards, alive])
+
+    def back(following, step):
+        reward, alive_t = step
+        value = alive_t * (reward + discount * following)
+        return value, value
+
+    _, returns = jax.lax.scan(back, jnp.zeros(rewards.shape[1]), (rewards, alive), reverse=True)
+    return returns
+
+
+def untruncated_mask(alive, terminated, discount, tolerance=TRUNCATION_TOLERANCE):
+    """[T, E] 1.0 where the measured return is (nearly) the true one: the step is in the episode, and
+    the episode either terminated within the rollout or the time limit is so far ahead that the
+    missing tail weighs at most `tolerance` (discount^(T - t) <= tolerance).
+
+    Args:
+      alive: [T, E] as in `discounted_returns`.
+      terminated: [E] 1.0 where the episode terminated before the rollout ended.
+    """
+    chex.assert_rank([alive, terminated], [2, 1])
+    steps_left = alive.shape[0] - jnp.arange(alive.shape[0])
+    far_from_limit = (discount ** steps_left.astype(jnp.float32)) <= tolerance
+    return alive * jnp.maximum(terminated[None, :], far_from_limit[:, None].astype(jnp.float32))
+
+
+def make_evaluator(venv: VectorEnv, policy, q_clip, discount: float):
+    """Returns pure `evaluate(actor_params, critic_params, num_clipped, key) -> metrics`.
+
+    venv.num_envs episodes run from fresh resets for at most venv.episode_length steps with the
+    deterministic policy; rewards count until each episode terminates. `q_clip(critic_params, obs,
+    action, num_clipped) -> [E]` is the critic's clipped estimate (eqs. 22, 24).
     """
 
-    def evaluate(actor_params, key):
+    def evaluate(actor_params, critic_params, num_clipped, key):
         state = venv.reset(key).brax_state
 
         def step(carry, _):
-            brax_state, alive, total, length = carry
+            brax_state, alive = carry
             action = policy(actor_params, brax_state.obs)
+            q = q_clip(critic_params, brax_state.obs, action, num_clipped)
             nxt = jax.vmap(venv.env.step)(brax_state, action)
-            total = total + alive * nxt.reward
-            length = length + alive
-            alive = alive * (1.0 - (nxt.done > 0.5))
-            return (nxt, alive, total, length), None
+            return (nxt, alive * (1.0 - (nxt.done > 0.5))), (nxt.reward, alive, q)
 
-        ones, zeros = jnp.ones((venv.num_envs,)), jnp.zeros((venv.num_envs,))
-        (_, _, returns, lengths), _ = jax.lax.scan(
-            step, (state, ones, zeros, zeros), None, length=venv.episode_length)
-        return {"eval/episode_return": jnp.mean(returns),
-                "eval/episode_return_std": jnp.std(returns),
-                "eval/episode_length": jnp.mean(lengths)}
+        ones = jnp.ones((venv.num_envs,))
+        (_, alive_after), (rewards, alive, q) = jax.lax.scan(
+            step, (state, ones), None, length=venv.episode_length)
+        episode_returns = jnp.sum(rewards * alive, axis=0)
+        true_returns = discounted_returns(rewards, alive, discount)
+        mask = untruncated_mask(alive, 1.0 - alive_after, discount)
+        count = jnp.sum(mask)
+        mean_over = lambda x: jnp.where(count > 0, jnp.sum(x * mask) / jnp.maximum(count, 1), jnp.nan)
+        return {"eval/episode_return": jnp.mean(episode_returns),
+                "eval/episode_return_std": jnp.std(episode_returns),
+                "eval/episode_length": jnp.mean(jnp.sum(alive, axis=0)),
+                "eval/q_estimate": mean_over(q),
+                "eval/true_return": mean_over(true_returns),
+                "eval/q_bias": mean_over(q - true_returns),
+                "eval/q_bias_states": count}
 
     return evaluate
+

@@ -38,6 +38,7 @@ class Learner:
     critic_loss: Callable
     actor_loss: Callable
     policy: Callable
+    q_clip: Callable
 
 
 def sample_mc_actions(key, action, num_samples, mean, std, clip):
@@ -79,10 +80,13 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped, config.huber_kappa)
         return loss, {"target_mean": jnp.mean(target)}
 
+    def q_clip(critic_params, obs, action, num_clipped):
+        """The critic's clipped value estimate Q_clip(s, a), eqs. 22 and 24: [B]."""
+        return losses.clipped_mean(critic.apply(critic_params, obs, action), num_clipped)
+
     def actor_loss(actor_params, critic_params, obs, num_clipped):
-        quantiles = critic.apply(critic_params, obs, actor.apply(actor_params, obs))
-        q_clip = losses.clipped_mean(quantiles, num_clipped)
-        return -jnp.mean(q_clip), {"q_clip": jnp.mean(q_clip)}
+        q = q_clip(critic_params, obs, actor.apply(actor_params, obs), num_clipped)
+        return -jnp.mean(q), {"q_clip": jnp.mean(q)}
 
     def init(key) -> TrainState:
         actor_params, critic_params = init_params(actor, critic, key, obs_size, action_size)
@@ -119,4 +123,5 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         return actor.apply(actor_params, obs)
 
     return Learner(init=init, update=update, bellman_target=bellman_target,
-                   critic_loss=critic_loss, actor_loss=actor_loss, policy=policy)
+                   critic_loss=critic_loss, actor_loss=actor_loss, policy=policy,
+                   q_clip=q_clip)

@@ -48,13 +48,18 @@ def make_train(config) -> Trainer:
     - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
     - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
-    - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi).
+    - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
+      critic's Q_clip at the visited state-actions against the discounted returns obtained.
     """
     venv = make_vector_env(config)
     eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
     learner = make_learner(config, venv.obs_size, venv.action_size)
-    evaluate_params = make_evaluator(eval_venv, learner.policy)
+    evaluate_params = make_evaluator(eval_venv, learner.policy, learner.q_clip, config.discount)
     trace_counts = {"warmup": 0, "train_chunk": 0, "evaluate": 0}
+
+    def clipped_at(env_steps):
+        return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
+                                            config.k_start, config.k_end, config.k_decay)
 
     def init(key) -> TrainingCarry:
         key, learner_key, env_key = jax.random.split(key, 3)
@@ -95,9 +100,7 @@ def make_train(config) -> Trainer:
             noise = config.explore_noise * jax.random.normal(act_key, action.shape)
             action = jnp.clip(action + noise, -1.0, 1.0)
         carry, stats = collect(carry.replace(key=key), action)
-        num_clipped = losses.num_clipped_quantiles(
-            carry.env_steps, config.total_steps, config.num_quantiles, config.k_start,
-            config.k_end, config.k_decay)
+        num_clipped = clipped_at(carry.env_steps)
         train_state, metrics = jax.lax.scan(
             lambda ts, k: sgd_step(ts, k, carry.buffer, num_clipped), carry.train_state,
             jax.random.split(update_key, config.updates_per_env_step))
@@ -126,7 +129,8 @@ def make_train(config) -> Trainer:
 
     def evaluate(carry: TrainingCarry, key):
         trace_counts["evaluate"] += 1
-        return evaluate_params(carry.train_state.actor_params, key)
+        return evaluate_params(carry.train_state.actor_params, carry.train_state.critic_params,
+                               clipped_at(carry.env_steps), key)
 
     return Trainer(init=jax.jit(init), warmup=jax.jit(warmup, donate_argnums=0),
                    train_chunk=jax.jit(train_chunk, donate_argnums=0),

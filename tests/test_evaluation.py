@@ -1,0 +1,45 @@
+"""Overestimation measurement (Fig. 4): true discounted returns, truncation, the logged metrics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kdac_jax.evaluation import discounted_returns, untruncated_mask
+from kdac_jax.trainer import make_train
+
+from conftest import tiny_config
+
+
+def test_discounted_returns_on_hand_made_rewards():
+    # column 0 runs to the end of the rollout, column 1 ends (terminates) after step 1
+    rewards = jnp.array([[1.0, 1.0], [2.0, 3.0], [3.0, 100.0], [4.0, 100.0]])
+    alive = jnp.array([[1.0, 1.0], [1.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
+    g = np.asarray(discounted_returns(rewards, alive, 0.5))
+    np.testing.assert_allclose(g[:, 0], [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4, 2 + 0.5 * 3 + 0.25 * 4,
+                                         3 + 0.5 * 4, 4])
+    np.testing.assert_allclose(g[:, 1], [1 + 0.5 * 3, 3, 0, 0])  # nothing after the terminal step
+
+
+def test_untruncated_mask_drops_states_near_the_time_limit_only():
+    alive = jnp.array([[1.0, 1.0], [1.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
+    terminated = jnp.array([0.0, 1.0])
+    # gamma 0.1, tolerance 0.02: a return is exact enough with >= 2 steps left (0.1^2 <= 0.02)
+    mask = np.asarray(untruncated_mask(alive, terminated, 0.1, tolerance=0.02))
+    np.testing.assert_array_equal(mask[:, 0], [1, 1, 1, 0])  # 4, 3, 2 steps left kept; 1 left dropped
+    np.testing.assert_array_equal(mask[:, 1], [1, 1, 0, 0])  # terminated: all its steps are exact
+
+
+def test_eval_logs_q_estimate_true_return_and_bias():
+    config = tiny_config(discount=0.9, episode_length=60)  # horizon 44 < 60 steps: measurable
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    carry, _ = trainer.train_chunk(carry)
+    result = jax.device_get(trainer.evaluate(carry, jax.random.PRNGKey(1)))
+    for key in ("eval/q_estimate", "eval/true_return", "eval/q_bias"):
+        assert np.isfinite(result[key]), key
+    np.testing.assert_allclose(result["eval/q_bias"],
+                               result["eval/q_estimate"] - result["eval/true_return"], rtol=1e-4,
+                               atol=1e-5)
+    assert result["eval/q_bias_states"] > 0
+    # rewards of point_mass are in (0, 1]: the true discounted return is in (0, 1 / (1 - gamma)]
+    assert 0.0 < result["eval/true_return"] <= 10.0
