@@ -8,12 +8,13 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 from kdac_jax import config as config_lib
 
 # Fields that define what the saved state means: a resume must not change them.
-STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "actor_hidden",
+STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "num_seeds", "actor_hidden",
                 "critic_hidden", "num_quantiles", "buffer_size", "checkpoint_buffer")
 
 
@@ -53,7 +54,7 @@ class Checkpointer:
         self._manager = _manager(run_dir, keep=config.keep_checkpoints)
 
     def save(self, carry) -> int:
-        step = int(carry.env_steps)
+        step = int(np.max(carry.env_steps))  # the same for every seed
         tree = _saved_tree(carry, self.config.checkpoint_buffer)
         self._manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(tree),
@@ -125,8 +126,9 @@ def _require_step(run_dir, step):
     return available if step is None else step
 
 
-def load_policy(run_dir, step: int | None = None):
-    """A jitted deterministic policy `obs -> action` from a run's checkpoint (latest by default).
+def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
+    """A jitted deterministic policy `obs -> action` from a run's checkpoint (latest by default);
+    for a multi-seed run, the agent `seed_index`.
 
     Restores only the actor parameters: no optimiser, replay buffer or environment is built.
     Returns (policy, config).
@@ -139,6 +141,11 @@ def load_policy(run_dir, step: int | None = None):
     env = make_env(config.env, config.backend)
     actor = Actor(env.action_size, tuple(config.actor_hidden))
     template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))
+    if config.num_seeds > 1:
+        if not 0 <= seed_index < config.num_seeds:
+            raise CheckpointError(f"seed_index={seed_index} is invalid: the run has "
+                                  f"{config.num_seeds} seeds (0 to {config.num_seeds - 1})")
+        template = jax.tree.map(lambda x: jnp.zeros((config.num_seeds, *x.shape), x.dtype), template)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
     manager = _manager(run_dir, read_only=True)
     try:
@@ -149,4 +156,6 @@ def load_policy(run_dir, step: int | None = None):
     finally:
         manager.close()
     params = restored["train_state"]["actor_params"]
+    if config.num_seeds > 1:
+        params = jax.tree.map(lambda x: x[seed_index], params)
     return jax.jit(lambda obs: actor.apply(params, obs)), config

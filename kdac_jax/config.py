@@ -30,6 +30,8 @@ class KDACConfig:
     """Time limit; reaching it truncates (bootstraps), it does not terminate."""
     seed: int = 0
     """Seed of every random draw of the run."""
+    num_seeds: int = 1
+    """Independent agents trained side by side (vmapped) in one program; agent i uses seed + i."""
 
     actor_hidden: tuple[int, ...] = (256, 256)
     """Hidden layer widths of the actor MLP."""
@@ -121,7 +123,7 @@ class KDACConfig:
 
         for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
                       "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes",
-                      "checkpoint_every", "keep_checkpoints"):
+                      "checkpoint_every", "keep_checkpoints", "num_seeds"):
             need(getattr(self, field) > 0, field, "must be a positive integer")
         need(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
         need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",

@@ -13,13 +13,15 @@ import threading
 import time
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import yaml
 from tqdm import tqdm
 
 from kdac_jax import checkpoint
 from kdac_jax import config as config_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
-from kdac_jax.trainer import make_train
+from kdac_jax.trainer import initial_key, make_train
 
 
 class NonFiniteError(RuntimeError):
@@ -79,7 +81,23 @@ def _crossed(before: int, after: int, every: int) -> bool:
 
 
 def _eval_key(config, env_steps: int):
-    return jax.random.fold_in(jax.random.PRNGKey(config.seed + 7919), env_steps)
+    keys = [jax.random.fold_in(jax.random.PRNGKey(config.seed + i + 7919), env_steps)
+            for i in range(config.num_seeds)]
+    return keys[0] if config.num_seeds == 1 else jnp.stack(keys)
+
+
+def _over_seeds(metrics: dict, num_seeds: int) -> dict:
+    """With several seeds: the mean under each key, plus `<key>/seeds_std` and `<key>/seed_<i>`."""
+    if num_seeds == 1:
+        return metrics
+    out = {}
+    for key, values in metrics.items():
+        values = np.asarray(values, np.float64)
+        finite = values[np.isfinite(values)]
+        out[key] = finite.mean() if finite.size else np.nan
+        out[f"{key}/seeds_std"] = finite.std() if finite.size else np.nan
+        out.update({f"{key}/seed_{i}": v for i, v in enumerate(values)})
+    return out
 
 
 def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None):
@@ -91,14 +109,14 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     run_dir = pathlib.Path(run_dir)
     trainer = make_train(config)
     start = time.time()
-    carry = trainer.init(jax.random.PRNGKey(config.seed))
+    carry = trainer.init(initial_key(config))
     if resume and checkpoint.latest_step(run_dir) is None:
         resume = False  # no checkpoint yet: the run restarts from scratch
         _keep_metrics_up_to(run_dir, 0)
     if resume:  # nothing in run_dir changes unless the restore succeeds
         carry = checkpoint.restore(run_dir, carry, config)
         write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
-        _keep_metrics_up_to(run_dir, int(carry.env_steps))
+        _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
     else:
         carry = trainer.warmup(carry)
     checkpointer = checkpoint.Checkpointer(run_dir, config)
@@ -111,7 +129,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     chunk_steps = config.chunk_env_steps * config.num_envs
     warmup_total = config.warmup_env_steps * config.num_envs
     end_steps = warmup_total + -(-(config.total_steps - warmup_total) // chunk_steps) * chunk_steps
-    env_steps = int(carry.env_steps)
+    env_steps = int(np.max(carry.env_steps))
     bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
                dynamic_ncols=True, desc=run_dir.name)
     last_eval, chunks, record, saved_at = None, 0, {}, env_steps
@@ -123,16 +141,18 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
             carry, metrics = train_chunk(carry)
             metrics = jax.device_get(metrics)
             elapsed = time.time() - t
-            before, env_steps = env_steps, int(metrics.pop("env_steps"))
+            before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
             chunks += 1
             _check_finite(metrics, env_steps, checkpoint.latest_step(run_dir))
-            metrics["training/sps"] = chunk_steps / elapsed
-            metrics["training/updates_per_s"] = (
-                config.chunk_env_steps * config.updates_per_env_step / elapsed)
-            metrics["training/compile_s"] = compile_s
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
                 metrics.update(jax.device_get(trainer.evaluate(carry, _eval_key(config, env_steps))))
+            metrics = _over_seeds(metrics, config.num_seeds)
+            if "eval/episode_return" in metrics:
                 last_eval = float(metrics["eval/episode_return"])
+            metrics["training/sps"] = config.num_seeds * chunk_steps / elapsed  # all seeds together
+            metrics["training/updates_per_s"] = (
+                config.num_seeds * config.chunk_env_steps * config.updates_per_env_step / elapsed)
+            metrics["training/compile_s"] = compile_s
             record = log.write(env_steps, metrics)
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
@@ -180,7 +200,7 @@ class _StopOnSigint:
 
 
 def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:
-    bad = [part for part in ("critic", "actor") if not metrics.pop(f"training/finite_{part}")]
+    bad = [part for part in ("critic", "actor") if not np.all(metrics.pop(f"training/finite_{part}"))]
     if bad:
         kept = f"last good checkpoint: env step {last_good}" if last_good is not None else \
             "no checkpoint had been saved yet"

@@ -48,6 +48,9 @@ def make_train(config) -> Trainer:
     - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
     - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
+    With `config.num_seeds` S > 1 each function maps over a leading seed axis of the carry, the keys
+    (`initial_key`) and the metrics.
+
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
       critic's Q_clip at the visited state-actions against the discounted returns obtained.
     """
@@ -132,10 +135,21 @@ def make_train(config) -> Trainer:
         return evaluate_params(carry.train_state.actor_params, carry.train_state.critic_params,
                                clipped_at(carry.env_steps), key)
 
+    if config.num_seeds > 1:  # independent agents side by side in one program: a leading seed axis
+        init, warmup, train_chunk = jax.vmap(init), jax.vmap(warmup), jax.vmap(train_chunk)
+        evaluate = jax.vmap(evaluate)
     return Trainer(init=jax.jit(init), warmup=jax.jit(warmup, donate_argnums=0),
                    train_chunk=jax.jit(train_chunk, donate_argnums=0),
                    evaluate=jax.jit(evaluate), learner=learner, venv=venv,
                    trace_counts=trace_counts)
+
+
+def initial_key(config) -> jax.Array:
+    """The key `Trainer.init` takes: PRNGKey(seed), or with S seeds the stack of PRNGKey(seed + i),
+    so that seed i of a multi-seed run is the single-seed run with seed + i."""
+    if config.num_seeds == 1:
+        return jax.random.PRNGKey(config.seed)
+    return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.num_seeds)])
 
 
 def _all_finite(tree) -> jax.Array:

@@ -75,3 +75,17 @@ def test_acting_uses_target_actor():
     b, _ = trainer.train_chunk(scrambled)
     np.testing.assert_array_equal(a.buffer.data.action[index:index + config.num_envs],
                                   b.buffer.data.action[index:index + config.num_envs])
+
+
+def test_ablations_are_config_switches_that_train():
+    """Fig. 7 ablations: no KL regularisation, no clipping (K = 0), non-distributional (N = 1)."""
+    ablations = {"no_kl": dict(kl_regularization=False), "no_clip": dict(k_start=0.0, k_end=0.0),
+                 "non_distributional": dict(num_quantiles=1, k_start=0.0, k_end=0.0),
+                 "eta_sweep": dict(eta=50.0), "n_sweep": dict(mc_samples=2)}
+    for name, overrides in ablations.items():
+        config = tiny_config(**overrides)
+        trainer = make_train(config)
+        carry, metrics = trainer.train_chunk(trainer.warmup(trainer.init(jax.random.PRNGKey(0))))
+        assert np.isfinite(float(metrics["training/critic_loss"])), name
+        if name in ("no_clip", "non_distributional"):
+            assert int(metrics["training/num_clipped"]) == 0, name

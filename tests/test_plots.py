@@ -1,0 +1,58 @@
+"""Run logs -> plots: curves across seeds, steps to threshold, PNG files."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from kdac_jax import plots
+
+
+def fake_run(folder, curves: dict[int, list]):
+    """A run directory whose metrics.jsonl has eval records at steps 100, 200, ... per seed."""
+    folder.mkdir(parents=True)
+    lines = []
+    n = len(next(iter(curves.values())))
+    for t in range(n):
+        record = {"env_steps": 100 * (t + 1), "training/critic_loss": 1.0}
+        values = [curves[s][t] for s in sorted(curves)]
+        record["eval/episode_return"] = float(np.mean(values))
+        record["eval/q_bias"] = 0.5 * float(np.mean(values))
+        if len(curves) > 1:
+            for s in sorted(curves):
+                record[f"eval/episode_return/seed_{s}"] = curves[s][t]
+                record[f"eval/q_bias/seed_{s}"] = 0.5 * curves[s][t]
+        lines.append(json.dumps(record))
+    (folder / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_group_curves_pool_runs_and_seeds(tmp_path):
+    a = fake_run(tmp_path / "a", {0: [1, 2, 3], 1: [3, 4, 5]})
+    b = fake_run(tmp_path / "b", {0: [2, 3, 4]})
+    steps, values = plots.group_curves([a, b], "eval/episode_return")
+    np.testing.assert_array_equal(steps, [100, 200, 300])
+    np.testing.assert_array_equal(values, [[1, 2, 3], [3, 4, 5], [2, 3, 4]])
+
+
+def test_steps_to_threshold():
+    steps = np.array([100, 200, 300])
+    values = np.array([[1.0, 5.0, 9.0], [0.0, 0.0, 2.0], [7.0, 7.0, 7.0]])
+    np.testing.assert_array_equal(plots.steps_to_threshold(steps, values, 5.0), [200, np.nan, 100])
+
+
+def test_plots_write_pngs_from_the_command_line(tmp_path):
+    a = fake_run(tmp_path / "a", {0: [1, 2, 3], 1: [3, 4, 5]})
+    b = fake_run(tmp_path / "b", {0: [2, 3, 4]})
+    out = tmp_path / "plots"
+    proc = subprocess.run([sys.executable, "-m", "kdac_jax.plots", "--group", f"KDAC={a}",
+                           "--group", f"noKL={b}", "--threshold", "3", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for name in ("learning_curves.png", "q_bias.png", "steps_to_threshold.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    bad = subprocess.run([sys.executable, "-m", "kdac_jax.plots", "--group", f"x={tmp_path / 'none'}"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no metrics.jsonl" in bad.stderr
