@@ -18,6 +18,8 @@ for s in $sections; do
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;
     sac_64) run sac_64 280 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --sac_epoch_vec_steps 50 --algos brax_sac ;;
     env_walker) run env_walker 100 env_throughput.py --envs walker2d --num_envs 64,1024,4096 --steps 200 ;;
+    scaling) n=$(python -c 'import jax; print(jax.local_device_count())')
+      for d in 1 2 4 8; do [ "$d" -le "$n" ] && run "scaling_$d" 200 train_throughput.py --env ant --num_envs 4096 --updates_per_env_step 16 --batch_size 4096 --chunk_env_steps 20 --seconds 15 --algos kdac --num_devices "$d"; done ;;
     *) echo "unknown section $s" ;;
   esac
 done

@@ -21,7 +21,7 @@ def kdac(args) -> dict:
                      update_ratio=args.updates_per_env_step / args.num_envs,
                      batch_size=args.batch_size, num_quantiles=args.num_quantiles,
                      mc_samples=args.mc_samples, warmup_steps=args.warmup_steps,
-                     log_every=args.chunk_env_steps * args.num_envs)
+                     log_every=args.chunk_env_steps * args.num_envs, num_devices=args.num_devices)
     config = make_config(overrides)
     t = time.perf_counter()
     trainer = make_train(config)
@@ -35,7 +35,7 @@ def kdac(args) -> dict:
         chunks += 1
     run_s = time.perf_counter() - t
     vec_steps = chunks * config.chunk_env_steps
-    return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs,
+    return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,
             "updates_per_env_step": config.updates_per_env_step, "batch_size": args.batch_size,
             "num_quantiles": args.num_quantiles, "mc_samples": args.mc_samples,
             "compile_s": compile_s, "warmup_and_setup_s": warmup_s,
@@ -91,6 +91,7 @@ def main():
     parser.add_argument("--chunk_env_steps", type=int, default=50, help="vectorised steps per chunk")
     parser.add_argument("--seconds", type=float, default=20.0, help="steady-state timing budget")
     parser.add_argument("--sac_epoch_vec_steps", type=int, default=200)
+    parser.add_argument("--num_devices", type=int, default=1, help="devices KDAC shards across")
     parser.add_argument("--algos", default="kdac,brax_sac")
     parser.add_argument("--out", default="bench/results/train_throughput.json")
     args = parser.parse_args()

@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     try:
         summary = runner.train(config, run_dir, resume=bool(args.resume),
                                progress=not args.no_progress)
-    except checkpoint.CheckpointError as err:
+    except (config_lib.ConfigError, checkpoint.CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except runner.NonFiniteError as err:

@@ -30,6 +30,8 @@ class KDACConfig:
     """Time limit; reaching it truncates (bootstraps), it does not terminate."""
     seed: int = 0
     """Seed of every random draw of the run."""
+    num_devices: int = 0
+    """Local devices to shard environments, replay and each batch across; 0 means all of them."""
     num_seeds: int = 1
     """Independent agents trained side by side (vmapped) in one program; agent i uses seed + i."""
 
@@ -126,6 +128,7 @@ class KDACConfig:
                       "checkpoint_every", "keep_checkpoints", "num_seeds"):
             need(getattr(self, field) > 0, field, "must be a positive integer")
         need(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
+        need(self.num_devices >= 0, "num_devices", "must be >= 0 (0 means all local devices)")
         need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",
              "must be a non-empty list of positive widths")
         need(all(w > 0 for w in self.critic_hidden) and self.critic_hidden, "critic_hidden",

@@ -15,6 +15,8 @@ from kdac_jax import losses, replay_buffer
 from kdac_jax.envs import EnvState, VectorEnv, make_vector_env
 from kdac_jax.evaluation import make_evaluator
 from kdac_jax.learner import Learner, TrainState, make_learner
+from kdac_jax.sharding import (carry_shardings, make_mesh, replicated, resolve_num_devices,
+                               split_along_devices)
 
 
 @struct.dataclass
@@ -48,12 +50,15 @@ def make_train(config) -> Trainer:
     - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
     - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
-    With `config.num_seeds` S > 1 each function maps over a leading seed axis of the carry, the keys
-    (`initial_key`) and the metrics.
-
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
       critic's Q_clip at the visited state-actions against the discounted returns obtained.
+
+    With `config.num_seeds` S > 1 each function maps over a leading seed axis of the carry, the keys
+    (`initial_key`) and the metrics. With several devices the carry is sharded across them
+    (`kdac_jax.sharding`); the functions are the same.
     """
+    num_devices = resolve_num_devices(config)
+    mesh = make_mesh(num_devices) if num_devices > 1 else None
     venv = make_vector_env(config)
     eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
     learner = make_learner(config, venv.obs_size, venv.action_size)
@@ -93,6 +98,8 @@ def make_train(config) -> Trainer:
     def sgd_step(train_state, key, buffer, num_clipped):
         sample_key, update_key = jax.random.split(key)
         batch = replay_buffer.sample(buffer, sample_key, config.batch_size)
+        if num_devices > 1:  # each device computes the loss of its part of the batch
+            batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
         return learner.update(train_state, batch, update_key, num_clipped)
 
     def env_step(carry: TrainingCarry, _):
@@ -138,8 +145,14 @@ def make_train(config) -> Trainer:
     if config.num_seeds > 1:  # independent agents side by side in one program: a leading seed axis
         init, warmup, train_chunk = jax.vmap(init), jax.vmap(warmup), jax.vmap(train_chunk)
         evaluate = jax.vmap(evaluate)
-    return Trainer(init=jax.jit(init), warmup=jax.jit(warmup, donate_argnums=0),
-                   train_chunk=jax.jit(train_chunk, donate_argnums=0),
+    carry_layout, chunk_layout = {}, {}
+    if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
+        shardings = carry_shardings(jax.eval_shape(init, initial_key(config)), mesh)
+        carry_layout = {"out_shardings": shardings}
+        chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
+    return Trainer(init=jax.jit(init, **carry_layout),
+                   warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
+                   train_chunk=jax.jit(train_chunk, donate_argnums=0, **chunk_layout),
                    evaluate=jax.jit(evaluate), learner=learner, venv=venv,
                    trace_counts=trace_counts)
 
