@@ -1,0 +1,33 @@
+"""The benchmark scripts run end to end for a few steps on the CPU (their numbers are GPU work)."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
+
+
+def run(script, *args):
+    proc = subprocess.run([sys.executable, str(BENCH / script), *args], cwd=BENCH,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_env_throughput_script(tmp_path):
+    out = tmp_path / "env.json"
+    run("env_throughput.py", "--envs", "point_mass", "--num_envs", "4,8", "--steps", "20", "--out", str(out))
+    result = json.loads(out.read_text())
+    assert result["kind"] == "env_throughput" and result["device"].startswith("cpu")
+    assert [r["num_envs"] for r in result["rows"]] == [4, 8]
+    assert all(r["env_steps_per_s"] > 0 and r["compile_s"] > 0 for r in result["rows"])
+
+
+def test_train_throughput_script_kdac(tmp_path):
+    out = tmp_path / "train.json"
+    run("train_throughput.py", "--env", "point_mass", "--num_envs", "4", "--updates_per_env_step", "2",
+        "--batch_size", "16", "--num_quantiles", "4", "--mc_samples", "2", "--warmup_steps", "64",
+        "--chunk_env_steps", "5", "--seconds", "0.5", "--algos", "kdac", "--out", str(out))
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["algo"] == "kdac" and row["updates_per_s"] == row["env_steps_per_s"] / 4 * 2
+    assert row["critic_loss_finite"] is True
