@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from absl import logging as absl_logging
 
-    from kdac_jax import checkpoint, envs, runner  # heavy imports after --help and flag errors
+    from kdac_jax import checkpoint, envs, runner, sharding  # heavy: after --help and flag errors
 
     absl_logging.set_verbosity(absl_logging.ERROR)  # Orbax's info/warning chatter
 
@@ -52,10 +52,12 @@ def main(argv=None) -> int:
             if args.config:
                 raise config_lib.ConfigError("--config cannot be combined with --resume")
             config = runner.resume_config(args.resume, overrides)
+            sharding.resolve_num_devices(config)
             run_dir = args.resume
         else:
             config = config_lib.make_config(overrides, args.config)
             envs.check_env_name(config.env)
+            sharding.resolve_num_devices(config)
             run_dir = runner.new_run_dir(config)
     except (config_lib.ConfigError, checkpoint.CheckpointError, runner.RunDirError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -65,7 +67,7 @@ def main(argv=None) -> int:
     try:
         summary = runner.train(config, run_dir, resume=bool(args.resume),
                                progress=not args.no_progress)
-    except (config_lib.ConfigError, checkpoint.CheckpointError) as err:
+    except checkpoint.CheckpointError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except runner.NonFiniteError as err:

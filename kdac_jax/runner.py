@@ -132,7 +132,8 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     env_steps = int(np.max(carry.env_steps))
     bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
                dynamic_ncols=True, desc=run_dir.name)
-    last_eval, chunks, record, saved_at = None, 0, {}, env_steps
+    saved_at = env_steps if resume else None  # env step of the newest checkpoint on disk
+    last_eval, chunks, record = None, 0, {}
     interrupt = _StopOnSigint()
     try:
         while (env_steps < end_steps and (max_chunks is None or chunks < max_chunks)
@@ -143,7 +144,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
             elapsed = time.time() - t
             before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
             chunks += 1
-            _check_finite(metrics, env_steps, checkpoint.latest_step(run_dir))
+            _check_finite(metrics, env_steps, saved_at)
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
                 metrics.update(jax.device_get(trainer.evaluate(carry, _eval_key(config, env_steps))))
             metrics = _over_seeds(metrics, config.num_seeds)

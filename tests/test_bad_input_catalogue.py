@@ -74,6 +74,7 @@ CASES = [
     ("batch_over_warmup", ["--batch_size", "512"], "warmup_steps=200 is invalid: must be >= batch_size=512"),
     ("fractional_updates", ["--update_ratio", "0.3"], "update_ratio=0.3 is invalid"),
     ("discount_above_one", ["--discount", "1.5"], "discount=1.5 is invalid"),
+    ("too_many_devices", ["--num_devices", "64"], "num_devices=64 is invalid: only 1 local device"),
     ("resume_missing_dir", lambda d: ["--resume", str(d / "no_such_run")], "no run there"),
     ("resume_dir_without_config", lambda d: (d.joinpath("empty").mkdir(), ["--resume", str(d / "empty")])[-1],
      "no run there (config.yaml missing)"),

@@ -41,7 +41,7 @@ def test_learns_point_mass_far_above_random_policy():
     assert int(carry.train_state.grad_steps) == 11 * config.chunk_env_steps * config.updates_per_env_step
     result = trainer.evaluate(carry, jax.random.PRNGKey(9))
     random_return = random_policy_return(config)
-    # optimum is about 45 (reach the origin in ~10 of 50 steps); random actions score about 5
+    # the trained policy scores about 45 of at most 50; uniform random actions about 8
     assert float(result["eval/episode_return"]) > random_return + 20.0, (result, random_return)
     assert trainer.trace_counts["train_chunk"] == 1  # no recompilation after the first chunk
     assert trainer.trace_counts["warmup"] == 1
