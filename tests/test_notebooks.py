@@ -1,12 +1,14 @@
 """Every notebook runs top to bottom on a tiny checkpoint made here, so none can rot."""
 
+import ctypes.util
 import pathlib
 
 import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from kdac_jax import runner
+from kdac_jax import checkpoint, runner
+from kdac_jax.trainer import initial_key, make_train
 
 from conftest import tiny_config
 
@@ -22,17 +24,42 @@ def tiny_run(tmp_path_factory):
     return run_dir
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_executes(path, tiny_run, tmp_path, monkeypatch):
-    monkeypatch.setenv("KDAC_RUN_DIR", str(tiny_run))
-    monkeypatch.setenv("KDAC_NOTEBOOK_OUT", str(tmp_path))
+def execute(path, run_dir, out_dir, monkeypatch) -> str:
+    monkeypatch.setenv("KDAC_RUN_DIR", str(run_dir))
+    monkeypatch.setenv("KDAC_NOTEBOOK_OUT", str(out_dir))
     notebook = nbformat.read(path, as_version=4)
     NotebookClient(notebook, timeout=600, kernel_name="python3",
                    resources={"metadata": {"path": str(path.parent)}}).execute()
-    text = "\n".join(o.get("text", "") for c in notebook.cells for o in c.get("outputs", []))
+    return "\n".join(o.get("text", "") for c in notebook.cells for o in c.get("outputs", []))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_executes(path, tiny_run, tmp_path, monkeypatch):
+    text = execute(path, tiny_run, tmp_path, monkeypatch)
     assert "return over 8 episodes" in text
     assert (tmp_path / "learning_curve.png").stat().st_size > 0
     assert (tmp_path / "rollout.gif").stat().st_size > 0
+
+
+@pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None,
+                    reason="headless MuJoCo rendering needs OSMesa (apt-get install libosmesa6)")
+def test_notebook_renders_a_mujoco_rollout(tmp_path, monkeypatch):
+    config = tiny_config(env="ant", output_dir=str(tmp_path / "runs"), run_name="ant", num_envs=2,
+                         total_steps=60, warmup_steps=40, batch_size=16, episode_length=20,
+                         actor_hidden=(16,), critic_hidden=(16,), num_quantiles=4, mc_samples=2,
+                         log_every=20, eval_episodes=2, buffer_size=100)
+    run_dir = runner.new_run_dir(config)  # an untrained checkpoint is enough to render
+    saver = checkpoint.Checkpointer(run_dir, config)
+    saver.save(make_train(config).init(initial_key(config)))
+    saver.close()
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "osmesa")
+    text = execute(NOTEBOOKS[0], run_dir, tmp_path / "out", monkeypatch)
+    assert "saved" in text and "rendering is not available" not in text, text
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(tmp_path / "out" / "rollout.gif")
+    assert len(frames) == 21 and frames[0].shape[:2] == (240, 320)
 
 
 def test_there_is_a_notebook():
