@@ -194,6 +194,8 @@ class _StopOnSigint:
     def _handle(self, signum, frame):
         self.requested = True
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("stopping after the current chunk, then saving a checkpoint "
+              "(Ctrl-C again stops at once and keeps the last saved one)", file=sys.stderr)
 
     def restore(self):
         if self._previous is not None:
