@@ -1,7 +1,9 @@
 """One typed, frozen run configuration: loaded from `configs/*.yaml`, overridden from the command line,
 validated once (before anything is compiled) with errors that name the field and the allowed range."""
 
+import ast
 import dataclasses
+import inspect
 import pathlib
 import typing
 
@@ -185,9 +187,6 @@ def field_names() -> list[str]:
 
 def field_docs() -> dict[str, str]:
     """Field name -> the docstring under it in this file (used for `--help`)."""
-    import ast
-    import inspect
-
     tree = ast.parse(inspect.getsource(KDACConfig))
     body = tree.body[0].body
     docs = {}

@@ -1,7 +1,5 @@
 """Orbax checkpoints: full-state round trip, exact resume, atomic saves, bad checkpoints, export."""
 
-import dataclasses
-import json
 import os
 import pathlib
 import shutil
