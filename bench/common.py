@@ -7,6 +7,7 @@ import platform
 import time
 
 import jax
+import jax.numpy as jnp
 
 
 def device_info() -> dict:
@@ -42,3 +43,10 @@ def write_results(path, rows: list[dict], kind: str) -> None:
     payload = {"kind": kind, **device_info(), "rows": rows}
     path.write_text(json.dumps(payload, indent=2))
     print(json.dumps(payload))
+
+
+def shim_device_put_replicated():
+    """Brax 0.14.2 calls jax.device_put_replicated, which jax >= 0.10 removed (PEERS.md)."""
+    def device_put_replicated(x, devices):
+        return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices))), x)
+    jax.device_put_replicated = device_put_replicated

@@ -11,7 +11,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from common import block, peak_memory_bytes, timed_compile, write_results
+from common import block, peak_memory_bytes, shim_device_put_replicated, timed_compile, write_results
 from kdac_jax.config import make_config
 from kdac_jax.trainer import make_train
 
@@ -45,18 +45,11 @@ def kdac(args) -> dict:
             "peak_memory_bytes": peak_memory_bytes()}
 
 
-def _shim_device_put_replicated():
-    """Brax 0.14.2 calls jax.device_put_replicated, which jax >= 0.10 removed (PEERS.md)."""
-    def device_put_replicated(x, devices):
-        return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices))), x)
-    jax.device_put_replicated = device_put_replicated
-
-
 def brax_sac(args) -> dict:
     from brax import envs
     from brax.training.agents.sac import train as sac
 
-    _shim_device_put_replicated()
+    shim_device_put_replicated()
     epoch_env_steps = args.sac_epoch_vec_steps * args.num_envs
     reports = []
     t = time.perf_counter()

@@ -5,6 +5,8 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
+
 BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
 
 
@@ -31,3 +33,15 @@ def test_train_throughput_script_kdac(tmp_path):
     row = json.loads(out.read_text())["rows"][0]
     assert row["algo"] == "kdac" and row["updates_per_s"] == row["env_steps_per_s"] / 4 * 2
     assert row["critic_loss_finite"] is True
+
+
+def test_brax_sac_run_logs_curves_our_plots_read(tmp_path):
+    from kdac_jax.plots import group_curves
+
+    out = tmp_path / "sac"
+    run("brax_sac_run.py", "--env", "fast", "--seeds", "0,1", "--total_steps", "600",
+        "--num_envs", "4", "--updates_per_env_step", "1", "--num_evals", "3", "--eval_episodes", "2",
+        "--warmup_steps", "64", "--episode_length", "20", "--out_dir", str(out))
+    steps, values = group_curves([out], "eval/episode_return")
+    assert values.shape == (2, len(steps)) and len(steps) == 3
+    assert np.all(np.isfinite(values))

@@ -1,0 +1,58 @@
+"""Brax SAC learning runs logged like ours (metrics.jsonl with `eval/episode_return`), so that
+`python -m kdac_jax.plots` compares them with KDAC runs. Paper settings passed explicitly (PEERS.md):
+  python bench/brax_sac_run.py --env ant --seeds 0,1,2 --total_steps 1000000 --out_dir runs/sac-ant
+"""
+
+import argparse
+import json
+import pathlib
+import time
+
+from common import shim_device_put_replicated
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--env", default="ant")
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--total_steps", type=int, default=1_000_000)
+    parser.add_argument("--num_envs", type=int, default=64)
+    parser.add_argument("--updates_per_env_step", type=int, default=64)
+    parser.add_argument("--num_evals", type=int, default=21)
+    parser.add_argument("--eval_episodes", type=int, default=10)
+    parser.add_argument("--warmup_steps", type=int, default=10_000)
+    parser.add_argument("--episode_length", type=int, default=1000)
+    parser.add_argument("--out_dir", required=True)
+    args = parser.parse_args()
+
+    from brax import envs
+    from brax.training.agents.sac import train as sac
+
+    shim_device_put_replicated()
+    out = pathlib.Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=False)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    curves = {}
+    for seed in seeds:
+        start, curve = time.time(), []
+        sac.train(environment=envs.get_environment(args.env, backend="mjx"),
+                  num_timesteps=args.total_steps, episode_length=args.episode_length,
+                  num_envs=args.num_envs, num_eval_envs=args.eval_episodes, learning_rate=3e-4,
+                  discounting=0.99, batch_size=256, num_evals=args.num_evals,
+                  min_replay_size=args.warmup_steps, max_replay_size=1_000_000,
+                  grad_updates_per_step=args.updates_per_env_step, deterministic_eval=True,
+                  seed=seed, progress_fn=lambda step, m: curve.append(
+                      (int(step), float(m["eval/episode_reward"]), time.time() - start)))
+        curves[seed] = curve
+    with open(out / "metrics.jsonl", "w") as f:
+        for i, (step, _, _) in enumerate(curves[seeds[0]]):
+            values = [curves[s][i][1] for s in seeds]
+            record = {"env_steps": step, "eval/episode_return": sum(values) / len(values),
+                      **{f"eval/episode_return/seed_{j}": v for j, v in enumerate(values)},
+                      "wall_s": curves[seeds[0]][i][2]}
+            f.write(json.dumps(record) + "\n")
+    print(out / "metrics.jsonl")
+
+
+if __name__ == "__main__":
+    main()
