@@ -48,6 +48,8 @@ def _band_plot(groups: dict, key: str, ylabel: str, title: str, path) -> pathlib
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, run_dirs in groups.items():
         steps, values = group_curves(run_dirs, key)
+        if steps.size == 0:  # this group does not log `key` (Brax SAC has no Q bias)
+            continue
         mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
         ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25)

@@ -56,3 +56,13 @@ def test_plots_write_pngs_from_the_command_line(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "kdac_jax.plots", "--group", f"x={tmp_path / 'none'}"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no metrics.jsonl" in bad.stderr
+
+
+def test_group_without_the_key_is_left_out_of_that_plot(tmp_path):
+    a = fake_run(tmp_path / "a", {0: [1, 2, 3]})
+    sac = tmp_path / "sac"
+    sac.mkdir()
+    (sac / "metrics.jsonl").write_text('{"env_steps": 100, "eval/episode_return": 1.0}\n')
+    steps, values = plots.group_curves([sac], "eval/q_bias")
+    assert steps.size == 0
+    assert plots.plot_q_bias({"KDAC": [a], "SAC": [sac]}, tmp_path / "q.png").stat().st_size > 0
