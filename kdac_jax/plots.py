@@ -39,13 +39,28 @@ def steps_to_threshold(steps: np.ndarray, values: np.ndarray, threshold: float) 
     return np.where(reached.any(axis=1), steps[first], np.nan).astype(float)
 
 
-def _band_plot(groups: dict, key: str, ylabel: str, title: str, path) -> pathlib.Path:
+def _figure():
     import matplotlib
 
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # files only: no display needed
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    return plt.subplots(figsize=(6, 4))
+
+
+def _save(fig, path) -> pathlib.Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _band_plot(groups: dict, key: str, ylabel: str, title: str, path) -> pathlib.Path:
+    fig, ax = _figure()
     for label, run_dirs in groups.items():
         steps, values = group_curves(run_dirs, key)
         if steps.size == 0:  # this group does not log `key` (Brax SAC has no Q bias)
@@ -57,12 +72,7 @@ def _band_plot(groups: dict, key: str, ylabel: str, title: str, path) -> pathlib
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend()
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_learning_curves(groups: dict, path, key: str = "eval/episode_return") -> pathlib.Path:
@@ -79,11 +89,6 @@ def plot_q_bias(groups: dict, path) -> pathlib.Path:
 def plot_steps_to_threshold(groups: dict, threshold: float, path,
                             key: str = "eval/episode_return") -> pathlib.Path:
     """Bars of the mean env steps to first reach `threshold` (seeds that never do are counted apart)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     labels, means, stds, never = [], [], [], []
     for label, run_dirs in groups.items():
         steps, values = group_curves(run_dirs, key)
@@ -92,19 +97,14 @@ def plot_steps_to_threshold(groups: dict, threshold: float, path,
         means.append(np.nanmean(hits) if np.isfinite(hits).any() else 0.0)
         stds.append(np.nanstd(hits) if np.isfinite(hits).any() else 0.0)
         never.append(int(np.isnan(hits).sum()))
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _figure()
     ax.bar(labels, means, yerr=stds, capsize=4)
     for i, count in enumerate(never):
         if count:
             ax.annotate(f"{count} never", (i, means[i]), ha="center", va="bottom")
     ax.set_ylabel(f"env steps to return >= {threshold:g}")
     ax.set_title("sample efficiency")
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def main(argv=None):
