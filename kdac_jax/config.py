@@ -78,6 +78,9 @@ class KDACConfig:
     """sigma of the Monte-Carlo action noise (eq. 26)."""
     mc_clip_actions: bool = True
     """Clip Monte-Carlo actions to the action bounds [-1, 1]."""
+    target_dtype: str = "float32"
+    """Matmul dtype of the target critic's Monte-Carlo pass (eqs. 25-27), float32 or bfloat16; its
+    quantiles are sorted and soft-maxed in float32 either way (docs/BENCHMARKS.md has the trade-off)."""
     kl_regularization: bool = True
     """False gives the "no KL" ablation: target r + gamma (1 - d) sorted theta(s', a')."""
     huber_kappa: float = 1.0
@@ -157,6 +160,8 @@ class KDACConfig:
              f"must be < total_steps={self.total_steps}")
         need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
              "must be one of mjx, generalized, positional, spring")
+        need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
+             "must be float32 or bfloat16")
         return self
 
 

@@ -52,9 +52,13 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     actor, critic = make_networks(config, action_size)
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
 
-    def critic_at_samples(params, obs, actions):
-        """Critic at one state per row and n actions per row, vmapped over the sample axis: [B, n, N]."""
-        return jax.vmap(lambda a: critic.apply(params, obs, a), in_axes=1, out_axes=1)(actions)
+    def critic_at_samples(params, obs, actions, dtype=jnp.float32):
+        """Critic at one state per row and n actions per row, vmapped over the sample axis, computed
+        in `dtype`: [B, n, N] float32."""
+        params, obs = jax.tree.map(lambda x: x.astype(dtype), (params, obs))
+        q = jax.vmap(lambda a: critic.apply(params, obs, a.astype(dtype)), in_axes=1,
+                     out_axes=1)(actions)
+        return q.astype(jnp.float32)
 
     def bellman_target(target_actor_params, target_critic_params, batch: Transition, key):
         discount = config.discount * (1.0 - batch.terminated)
@@ -62,20 +66,23 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         if not config.kl_regularization:
             q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
             return losses.distributional_td_target(q_next, batch.reward, discount)
-        key_s, key_next = jax.random.split(key)
-        mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
-                  std=config.mc_noise_std, clip=config.mc_clip_actions)
-        actions_s = jnp.concatenate(
-            [batch.action[:, None], sample_mc_actions(key_s, batch.action, **mc)], axis=1)
-        q_s = critic_at_samples(target_critic_params, batch.obs, actions_s)
-        q_next_mc = critic_at_samples(target_critic_params, batch.next_obs,
-                                      sample_mc_actions(key_next, next_action, **mc))
-        return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next_mc, batch.reward,
+        # One target-critic pass for both states: rows [0, B) hold s with a and the n samples around
+        # a, rows [B, 2B) hold s' with a' and the n samples around a'. Column 0 of the s' rows (a'
+        # itself) is not in eq. 25; computing it costs 1 / (2n + 2) extra and saves a second pass.
+        anchors = jnp.concatenate([batch.action, next_action])
+        actions = jnp.concatenate([anchors[:, None], sample_mc_actions(
+            key, anchors, config.mc_samples, config.mc_noise_mean, config.mc_noise_std,
+            config.mc_clip_actions)], axis=1)
+        q = critic_at_samples(target_critic_params, jnp.concatenate([batch.obs, batch.next_obs]),
+                              actions, jnp.dtype(config.target_dtype))
+        q_s, q_next = jnp.split(q, 2)
+        return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next[:, 1:], batch.reward,
                                             discount, config.eta)
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped):
-        target = jax.lax.stop_gradient(
-            bellman_target(target_actor_params, target_critic_params, batch, key))
+        with jax.named_scope("bellman_target"):
+            target = jax.lax.stop_gradient(
+                bellman_target(target_actor_params, target_critic_params, batch, key))
         quantiles = critic.apply(critic_params, batch.obs, batch.action)
         loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped, config.huber_kappa)
         return loss, {"target_mean": jnp.mean(target)}
@@ -97,24 +104,32 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
                           grad_steps=jnp.zeros((), jnp.int32))
 
     def update(state: TrainState, batch: Transition, key, num_clipped):
-        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state.target_actor_params, state.target_critic_params, batch, key,
-            num_clipped)
-        c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, c_updates)
+        # the named scopes label the compiled ops for profiles (bench/profile_update.py)
+        with jax.named_scope("critic_update"):
+            (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+                state.critic_params, state.target_actor_params, state.target_critic_params, batch,
+                key, num_clipped)
+            with jax.named_scope("adam"):
+                c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
+                critic_params = optax.apply_updates(state.critic_params, c_updates)
 
-        (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params, critic_params, batch.obs, num_clipped)
-        a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state)
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
+        with jax.named_scope("actor_update"):
+            (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+                state.actor_params, critic_params, batch.obs, num_clipped)
+            with jax.named_scope("adam"):
+                a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state)
+                actor_params = optax.apply_updates(state.actor_params, a_updates)
 
-        xi = config.target_smoothing
-        state = state.replace(
-            actor_params=actor_params, critic_params=critic_params,
-            target_actor_params=optax.incremental_update(actor_params, state.target_actor_params, xi),
-            target_critic_params=optax.incremental_update(critic_params, state.target_critic_params, xi),
-            actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
-            grad_steps=state.grad_steps + 1)
+        with jax.named_scope("target_update"):
+            xi = config.target_smoothing
+            state = state.replace(
+                actor_params=actor_params, critic_params=critic_params,
+                target_actor_params=optax.incremental_update(actor_params,
+                                                             state.target_actor_params, xi),
+                target_critic_params=optax.incremental_update(critic_params,
+                                                              state.target_critic_params, xi),
+                actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
+                grad_steps=state.grad_steps + 1)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
         return state, metrics
 

@@ -97,7 +97,8 @@ def make_train(config) -> Trainer:
 
     def sgd_step(train_state, key, buffer, num_clipped):
         sample_key, update_key = jax.random.split(key)
-        batch = replay_buffer.sample(buffer, sample_key, config.batch_size)
+        with jax.named_scope("replay_sample"):
+            batch = replay_buffer.sample(buffer, sample_key, config.batch_size)
         if num_devices > 1:  # each device computes the loss of its part of the batch
             batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
         return learner.update(train_state, batch, update_key, num_clipped)
@@ -109,7 +110,8 @@ def make_train(config) -> Trainer:
         if config.explore_noise > 0:
             noise = config.explore_noise * jax.random.normal(act_key, action.shape)
             action = jnp.clip(action + noise, -1.0, 1.0)
-        carry, stats = collect(carry.replace(key=key), action)
+        with jax.named_scope("env_step"):
+            carry, stats = collect(carry.replace(key=key), action)
         num_clipped = clipped_at(carry.env_steps)
         train_state, metrics = jax.lax.scan(
             lambda ts, k: sgd_step(ts, k, carry.buffer, num_clipped), carry.train_state,

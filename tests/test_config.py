@@ -50,6 +50,7 @@ BAD = [
     ({"eta": "big"}, "eta='big' has the wrong type: expected float"),
     ({"actor_hidden": (0, 4)}, "actor_hidden"),
     ({"warmup_steps": 5000}, "warmup_steps=5000 is invalid: must be < total_steps=4000"),
+    ({"target_dtype": "float16"}, "target_dtype='float16' is invalid: must be float32 or bfloat16"),
 ]
 
 

@@ -62,12 +62,11 @@ def test_bellman_target_equals_per_sample_loop(setup):
     key = jax.random.PRNGKey(3)
     got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key)
 
-    key_s, key_next = jax.random.split(key)
-    mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean, std=config.mc_noise_std,
-              clip=True)
-    a_mc = sample_mc_actions(key_s, batch.action, **mc)
     next_action = actor.apply(state.target_actor_params, batch.next_obs)
-    a_next_mc = sample_mc_actions(key_next, next_action, **mc)
+    # the learner draws the noise of both action sets in one call: rows of a, then rows of a'
+    a_mc, a_next_mc = jnp.split(sample_mc_actions(
+        key, jnp.concatenate([batch.action, next_action]), config.mc_samples, config.mc_noise_mean,
+        config.mc_noise_std, True), 2)
     q = lambda o, a: np.asarray(critic.apply(state.target_critic_params, o, a))
     q_s_mc = np.stack([q(batch.obs, a_mc[:, j]) for j in range(config.mc_samples)], 1)
     q_next_mc = np.stack([q(batch.next_obs, a_next_mc[:, j]) for j in range(config.mc_samples)], 1)
@@ -157,3 +156,19 @@ def test_update_serves_changing_k_without_retrace(setup):
     for k in range(0, 8):
         state, _ = update(state, batch, jax.random.PRNGKey(k), jnp.int32(k))
     assert len(traces) == 1
+
+
+def test_bfloat16_target_pass_is_close_to_float32(setup):
+    """target_dtype=bfloat16 only rounds the target critic's matmuls: the target stays float32 and
+    within bf16 rounding (8 bits of mantissa) of the float32 one."""
+    config, _, state, batch = setup
+    key = jax.random.PRNGKey(5)
+    targets = {}
+    for dtype in ("float32", "bfloat16"):
+        learner = make_learner(dataclasses.replace(config, target_dtype=dtype), OBS, ACT)
+        targets[dtype] = learner.bellman_target(state.target_actor_params,
+                                                state.target_critic_params, batch, key)
+    assert targets["bfloat16"].dtype == jnp.float32
+    error = jnp.linalg.norm(targets["bfloat16"] - targets["float32"]) / jnp.linalg.norm(
+        targets["float32"])
+    assert 0 < float(error) < 2e-2

@@ -1,0 +1,131 @@
+"""Where the time of a training chunk goes: steady-state rate, then a device trace of whole chunks with
+the GPU kernels summed by name (busy time, launches per gradient update, the largest kernels).
+
+  python bench/profile_update.py --env ant --num_envs 64 --updates_per_env_step 64 --out FILE
+Uses `jax.profiler.trace(create_perfetto_trace=True)`, whose Chrome-format trace jaxlib writes itself
+(no TensorBoard needed); the raw trace is kept under --trace_dir for Perfetto / chrome://tracing.
+"""
+
+import argparse
+import collections
+import gzip
+import json
+import pathlib
+import re
+import tempfile
+import time
+
+import jax
+
+from common import block, timed_compile, write_results
+from kdac_jax.config import make_config, parse_value
+from kdac_jax.trainer import make_train
+
+
+def kernel_summary(trace_file: pathlib.Path, num_updates: int, top: int) -> dict:
+    """Sums the trace's device-stream events by name; `num_updates` divides the launch count."""
+    events = json.loads(gzip.decompress(trace_file.read_bytes()))["traceEvents"]
+    process, thread = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            process[e["pid"]] = e["args"]["name"]
+        if e.get("ph") == "M" and e.get("name") == "thread_name":
+            thread[(e["pid"], e["tid"])] = e["args"]["name"]
+    lanes = collections.defaultdict(lambda: [0, 0.0])
+    kernels = collections.defaultdict(lambda: [0, 0.0])
+    scopes = collections.defaultdict(lambda: [0, 0.0])
+    samples = []
+    first, last = float("inf"), 0.0
+    for e in events:
+        if e.get("ph") != "X":
+            continue
+        proc, lane = process.get(e["pid"], "?"), thread.get((e["pid"], e["tid"]), "?")
+        lanes[f"{proc} | {lane}"][0] += 1
+        lanes[f"{proc} | {lane}"][1] += e.get("dur", 0.0)
+        if re.search(r"gpu|device", proc, re.I) and re.search(r"stream", lane, re.I):
+            kernels[e["name"]][0] += 1
+            kernels[e["name"]][1] += e.get("dur", 0.0)
+            scope = _scope(e.get("args", {}))
+            scopes[scope][0] += 1
+            scopes[scope][1] += e.get("dur", 0.0)
+            if len(samples) < 20:
+                samples.append(e)
+            first, last = min(first, e["ts"]), max(last, e["ts"] + e.get("dur", 0.0))
+    busy_us = sum(d for _, d in kernels.values())
+    launches = sum(c for c, _ in kernels.values())
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1][1])[:top]
+    return {"device_busy_us": busy_us, "device_span_us": last - first if launches else 0.0,
+            "launches": launches, "launches_per_update": launches / max(num_updates, 1),
+            "busy_us_per_update": busy_us / max(num_updates, 1),
+            "lanes": {k: {"events": c, "us": d} for k, (c, d) in sorted(lanes.items())},
+            "top_kernels": [{"name": k[:160], "launches": c, "us": d, "share": d / max(busy_us, 1e-9)}
+                            for k, (c, d) in ranked],
+            "scopes": [{"scope": k, "launches": c, "us": d, "share": d / max(busy_us, 1e-9)}
+                       for k, (c, d) in sorted(scopes.items(), key=lambda kv: -kv[1][1])],
+            "sample_events": samples}
+
+
+SCOPES = ("actor_update", "critic_update", "target_update", "bellman_target", "replay_sample",
+          "env_step", "sort", "adam")
+
+
+def _scope(args: dict) -> str:
+    """The innermost of our named scopes found in an event's op-name metadata ('?' if none)."""
+    text = " ".join(str(v) for v in args.values())
+    found = [(text.rfind(s), s) for s in SCOPES if s in text]
+    return max(found)[1] if found else "?"
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--env", default="ant")
+    parser.add_argument("--num_envs", type=int, default=64)
+    parser.add_argument("--updates_per_env_step", type=int, default=64)
+    parser.add_argument("--chunk_env_steps", type=int, default=20)
+    parser.add_argument("--seconds", type=float, default=10.0, help="steady-state timing budget")
+    parser.add_argument("--profiled_chunks", type=int, default=2)
+    parser.add_argument("--top", type=int, default=30)
+    parser.add_argument("--label", default="", help="names this variant in the results")
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="further config fields, e.g. num_quantiles=8 (paper sizes otherwise)")
+    parser.add_argument("--trace_dir", default=None, help="where the raw trace goes (a temp dir if unset)")
+    parser.add_argument("--out", default="bench/results/profile_update.json")
+    args = parser.parse_args()
+    fields = dict(item.split("=", 1) for item in args.set)
+    config = make_config(dict(env=args.env, num_envs=args.num_envs, total_steps=100_000_000,
+                              update_ratio=args.updates_per_env_step / args.num_envs,
+                              log_every=args.chunk_env_steps * args.num_envs,
+                              **{name: parse_value(name, text) for name, text in fields.items()}))
+    trainer = make_train(config)
+    carry = block(trainer.warmup(trainer.init(jax.random.PRNGKey(0))))
+    chunk, compile_s = timed_compile(trainer.train_chunk, carry)
+    carry, _ = block(chunk(carry))
+    chunks, t = 0, time.perf_counter()
+    while chunks < 2 or time.perf_counter() - t < args.seconds:
+        carry, _ = block(chunk(carry))
+        chunks += 1
+    updates_per_chunk = config.chunk_env_steps * config.updates_per_env_step
+    updates_per_s = chunks * updates_per_chunk / (time.perf_counter() - t)
+
+    trace_dir = pathlib.Path(args.trace_dir or tempfile.mkdtemp(prefix="kdac_trace_"))
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        for _ in range(args.profiled_chunks):
+            carry, _ = block(chunk(carry))
+    trace_file = next(trace_dir.rglob("perfetto_trace.json.gz"))
+    summary = kernel_summary(trace_file, args.profiled_chunks * updates_per_chunk, args.top)
+    row = {"label": args.label, "env": args.env, "num_envs": args.num_envs,
+           "updates_per_env_step": config.updates_per_env_step, "compile_s": compile_s,
+           "updates_per_s": updates_per_s, "us_per_update": 1e6 / updates_per_s, **summary}
+    print(f"{args.label}: {updates_per_s:,.0f} updates/s = {1e6 / updates_per_s:.0f} us/update; "
+          f"device busy {summary['busy_us_per_update']:.0f} us/update in "
+          f"{summary['launches_per_update']:.0f} launches", flush=True)
+    for k in summary["top_kernels"][:12]:
+        print(f"  {k['share']:6.1%} {k['us'] / max(args.profiled_chunks * updates_per_chunk, 1):7.1f} us/upd"
+              f" x{k['launches']:6d}  {k['name'][:90]}")
+    for k in summary["scopes"]:
+        print(f"  scope {k['scope']:>15}: {k['share']:6.1%}, {k['launches'] / max(args.profiled_chunks * updates_per_chunk, 1):6.1f} launches/upd")
+    write_results(args.out, [row], "profile_update")
+
+
+if __name__ == "__main__":
+    main()
