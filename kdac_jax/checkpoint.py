@@ -133,14 +133,14 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     Restores only the actor parameters: no optimiser, replay buffer or environment is built.
     Returns (policy, config).
     """
-    from kdac_jax.envs import make_env
+    from kdac_jax.envs import env_sizes
     from kdac_jax.networks import Actor
 
     config = load_config(run_dir, step)
     step = _require_step(run_dir, step)
-    env = make_env(config.env, config.backend)
-    actor = Actor(env.action_size, tuple(config.actor_hidden))
-    template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))
+    obs_size, action_size = env_sizes(config)
+    actor = Actor(action_size, tuple(config.actor_hidden))
+    template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))
     if config.num_seeds > 1:
         if not 0 <= seed_index < config.num_seeds:
             raise CheckpointError(f"seed_index={seed_index} is invalid: the run has "

@@ -21,7 +21,8 @@ class KDACConfig:
     """Every knob of a KDAC run. Defaults are the paper's (Tables II and III, ant preset)."""
 
     env: str = "ant"
-    """Environment name: a brax environment (ant, halfcheetah, walker2d, ...) or `point_mass`."""
+    """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), `point_mass`, or
+    gym:<id> for a gymnasium env stepped on the host (gym:HalfCheetah-v5, gym:BipedalWalker-v3...)."""
     backend: str = "mjx"
     """Physics backend for brax environments (mjx, generalized, positional, spring)."""
     num_envs: int = 64
@@ -160,6 +161,9 @@ class KDACConfig:
              f"must be < total_steps={self.total_steps}")
         need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
              "must be one of mjx, generalized, positional, spring")
+        if self.env.startswith("gym:"):  # host envs: one agent on the default device
+            need(self.num_seeds == 1, "num_seeds", "must be 1 for a gym: environment")
+            need(self.num_devices in (0, 1), "num_devices", "must be 0 or 1 for a gym: environment")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
         return self
@@ -227,6 +231,9 @@ def _coerce(name: str, value):
 
 
 def preset_path(env: str) -> pathlib.Path:
+    """configs/<env>.yaml; for gym:<Task>-v<k>, configs/gym_<task>.yaml (e.g. gym_halfcheetah)."""
+    if env.startswith("gym:"):
+        return CONFIG_DIR / f"gym_{env[4:].split('-v')[0].lower()}.yaml"
     return CONFIG_DIR / f"{env}.yaml"
 
 

@@ -11,6 +11,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from kdac_jax.config import ConfigError
+from kdac_jax.host_envs import host_env_sizes, is_host_env, make_gym_env
 from kdac_jax.replay_buffer import Transition
 
 
@@ -63,8 +64,20 @@ def make_env(name: str, backend: str = "mjx") -> Env:
 
 
 def check_env_name(name: str) -> None:
-    if name not in available_envs():
-        raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}")
+    """Raises ConfigError for an env that cannot be made (a `gym:` one is built once to check)."""
+    if is_host_env(name):
+        make_gym_env(name, episode_length=1).close()
+    elif name not in available_envs():
+        raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}, "
+                          f"or gym:<id> for a gymnasium env (e.g. gym:HalfCheetah-v5)")
+
+
+def env_sizes(config) -> tuple[int, int]:
+    """(observation size, action size) of the config's env, MJX or `gym:`."""
+    if is_host_env(config.env):
+        return host_env_sizes(config.env)
+    env = make_env(config.env, config.backend)
+    return env.observation_size, env.action_size
 
 
 @struct.dataclass

@@ -71,18 +71,27 @@ def make_evaluator(venv: VectorEnv, policy, q_clip, discount: float):
         ones = jnp.ones((venv.num_envs,))
         (_, alive_after), (rewards, alive, q) = jax.lax.scan(
             step, (state, ones), None, length=venv.episode_length)
-        episode_returns = jnp.sum(rewards * alive, axis=0)
-        true_returns = discounted_returns(rewards, alive, discount)
-        mask = untruncated_mask(alive, 1.0 - alive_after, discount)
-        count = jnp.sum(mask)
-        mean_over = lambda x: jnp.where(count > 0, jnp.sum(x * mask) / jnp.maximum(count, 1), jnp.nan)
-        return {"eval/episode_return": jnp.mean(episode_returns),
-                "eval/episode_return_std": jnp.std(episode_returns),
-                "eval/episode_length": jnp.mean(jnp.sum(alive, axis=0)),
-                "eval/q_estimate": mean_over(q),
-                "eval/true_return": mean_over(true_returns),
-                "eval/q_bias": mean_over(q - true_returns),
-                "eval/q_bias_states": count}
+        return episode_metrics(rewards, alive, 1.0 - alive_after, q, discount)
 
     return evaluate
 
+
+def episode_metrics(rewards, alive, terminated, q, discount) -> dict:
+    """The evaluation metrics of E episodes rolled out for T = episode_length steps.
+
+    Args:
+      rewards: [T, E]; alive: [T, E] as in `discounted_returns`; terminated: [E] 1.0 where the
+        episode terminated within the T steps; q: [T, E] the critic's Q_clip at each visited (s, a).
+    """
+    episode_returns = jnp.sum(rewards * alive, axis=0)
+    true_returns = discounted_returns(rewards, alive, discount)
+    mask = untruncated_mask(alive, terminated, discount)
+    count = jnp.sum(mask)
+    mean_over = lambda x: jnp.where(count > 0, jnp.sum(x * mask) / jnp.maximum(count, 1), jnp.nan)
+    return {"eval/episode_return": jnp.mean(episode_returns),
+            "eval/episode_return_std": jnp.std(episode_returns),
+            "eval/episode_length": jnp.mean(jnp.sum(alive, axis=0)),
+            "eval/q_estimate": mean_over(q),
+            "eval/true_return": mean_over(true_returns),
+            "eval/q_bias": mean_over(q - true_returns),
+            "eval/q_bias_states": count}

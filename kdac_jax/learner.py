@@ -39,6 +39,8 @@ class Learner:
     actor_loss: Callable
     policy: Callable
     q_clip: Callable
+    obs_size: int
+    action_size: int
 
 
 def sample_mc_actions(key, action, num_samples, mean, std, clip):
@@ -139,4 +141,4 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
 
     return Learner(init=init, update=update, bellman_target=bellman_target,
                    critic_loss=critic_loss, actor_loss=actor_loss, policy=policy,
-                   q_clip=q_clip)
+                   q_clip=q_clip, obs_size=obs_size, action_size=action_size)

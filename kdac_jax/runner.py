@@ -43,7 +43,7 @@ def write_atomic(path: pathlib.Path, text: str) -> None:
 
 def new_run_dir(config) -> pathlib.Path:
     """Creates this run's directory with its resolved config; refuses one that holds anything."""
-    name = config.run_name or f"{config.env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    name = config.run_name or f"{config.env.replace(':', '-')}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = pathlib.Path(config.output_dir) / name
     if run_dir.exists() and any(run_dir.iterdir()):
         raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
@@ -123,7 +123,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     log = MetricsLog(run_dir)
 
     t0 = time.time()
-    train_chunk = trainer.train_chunk.lower(carry).compile()
+    train_chunk = trainer.compile_chunk(carry)
     compile_s = time.time() - t0
 
     chunk_steps = config.chunk_env_steps * config.num_envs

@@ -9,12 +9,15 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from kdac_jax.config import ConfigError
+from kdac_jax.host_envs import is_host_env
 
 DATA_AXIS = "data"
 
 
 def resolve_num_devices(config) -> int:
     """The number of devices the run uses (config.num_devices, 0 = all local ones), checked."""
+    if is_host_env(config.env):  # one agent, on the default device
+        return 1
     available = jax.local_device_count()
     count = config.num_devices or available
     if count > available:

@@ -13,6 +13,7 @@ from flax import struct
 
 from kdac_jax import losses, replay_buffer
 from kdac_jax.envs import EnvState, VectorEnv, make_vector_env
+from kdac_jax.host_envs import is_host_env
 from kdac_jax.evaluation import make_evaluator
 from kdac_jax.learner import Learner, TrainState, make_learner
 from kdac_jax.sharding import (carry_shardings, make_mesh, replicated, resolve_num_devices,
@@ -37,6 +38,7 @@ class Trainer:
     init: Callable
     warmup: Callable
     train_chunk: Callable
+    compile_chunk: Callable
     evaluate: Callable
     learner: Learner
     venv: VectorEnv
@@ -50,99 +52,63 @@ def make_train(config) -> Trainer:
     - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
     - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
+      `compile_chunk(carry)` returns it compiled ahead of time;
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
       critic's Q_clip at the visited state-actions against the discounted returns obtained.
 
     With `config.num_seeds` S > 1 each function maps over a leading seed axis of the carry, the keys
     (`initial_key`) and the metrics. With several devices the carry is sharded across them
-    (`kdac_jax.sharding`); the functions are the same.
+    (`kdac_jax.sharding`); the functions are the same. A `gym:` env is stepped on the host
+    (`kdac_jax.host_trainer`) around the same jitted learning step.
     """
+    if is_host_env(config.env):
+        from kdac_jax.host_trainer import make_host_train
+        return make_host_train(config)
     num_devices = resolve_num_devices(config)
     mesh = make_mesh(num_devices) if num_devices > 1 else None
     venv = make_vector_env(config)
     eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
     learner = make_learner(config, venv.obs_size, venv.action_size)
     evaluate_params = make_evaluator(eval_venv, learner.policy, learner.q_clip, config.discount)
+    steps = make_learning_steps(config, learner, mesh)
     trace_counts = {"warmup": 0, "train_chunk": 0, "evaluate": 0}
-
-    def clipped_at(env_steps):
-        return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
-                                            config.k_start, config.k_end, config.k_decay)
 
     def init(key) -> TrainingCarry:
         key, learner_key, env_key = jax.random.split(key, 3)
-        return TrainingCarry(
-            train_state=learner.init(learner_key),
-            buffer=replay_buffer.init_buffer(config.buffer_size, venv.obs_size, venv.action_size),
-            env_state=venv.reset(env_key), key=key, env_steps=jnp.zeros((), jnp.int32))
+        return steps.init(key, learner_key, venv.reset(env_key))
 
-    def collect(carry: TrainingCarry, action) -> tuple[TrainingCarry, object]:
-        env_state, transition, stats = venv.step(carry.env_state, action)
-        return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
-                             env_state=env_state,
-                             env_steps=carry.env_steps + config.num_envs), stats
+    def collect(carry: TrainingCarry, action) -> tuple[TrainingCarry, object, object]:
+        with jax.named_scope("env_step"):
+            env_state, transition, stats = venv.step(carry.env_state, action)
+        return carry.replace(env_state=env_state), transition, stats
 
     def warmup(carry: TrainingCarry) -> TrainingCarry:
         trace_counts["warmup"] += 1
 
         def random_step(carry, _):
-            key, action_key = jax.random.split(carry.key)
-            action = jax.random.uniform(action_key, (config.num_envs, venv.action_size),
-                                        minval=-1.0, maxval=1.0)
-            carry, _ = collect(carry.replace(key=key), action)
-            return carry, None
+            carry, action = steps.random_action(carry)
+            carry, transition, _ = collect(carry, action)
+            return steps.store(carry, transition), None
 
         carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
         return carry
 
-    def sgd_step(train_state, key, buffer, num_clipped):
-        sample_key, update_key = jax.random.split(key)
-        with jax.named_scope("replay_sample"):
-            batch = replay_buffer.sample(buffer, sample_key, config.batch_size)
-        if num_devices > 1:  # each device computes the loss of its part of the batch
-            batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
-        return learner.update(train_state, batch, update_key, num_clipped)
-
     def env_step(carry: TrainingCarry, _):
-        key, act_key, update_key = jax.random.split(carry.key, 3)
-        obs = carry.env_state.brax_state.obs
-        action = learner.policy(carry.train_state.target_actor_params, obs)
-        if config.explore_noise > 0:
-            noise = config.explore_noise * jax.random.normal(act_key, action.shape)
-            action = jnp.clip(action + noise, -1.0, 1.0)
-        with jax.named_scope("env_step"):
-            carry, stats = collect(carry.replace(key=key), action)
-        num_clipped = clipped_at(carry.env_steps)
-        train_state, metrics = jax.lax.scan(
-            lambda ts, k: sgd_step(ts, k, carry.buffer, num_clipped), carry.train_state,
-            jax.random.split(update_key, config.updates_per_env_step))
-        metrics = jax.tree.map(jnp.mean, metrics)
-        metrics.update(num_clipped=num_clipped, episode_return_sum=stats.return_sum,
-                       episode_count=stats.count)
-        return carry.replace(train_state=train_state), metrics
+        carry, action, update_key = steps.act(carry, carry.env_state.brax_state.obs)
+        carry, transition, stats = collect(carry, action)
+        carry, metrics = steps.learn(steps.store(carry, transition), update_key)
+        metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
+        return carry, metrics
 
     def train_chunk(carry: TrainingCarry):
         trace_counts["train_chunk"] += 1
         carry, per_step = jax.lax.scan(env_step, carry, None, length=config.chunk_env_steps)
-        episodes = jnp.sum(per_step.pop("episode_count"))
-        return_sum = jnp.sum(per_step.pop("episode_return_sum"))
-        metrics = {f"training/{name}": jnp.mean(value) for name, value in per_step.items()}
-        metrics["training/num_clipped"] = per_step["num_clipped"][-1]
-        metrics["training/episodes"] = episodes
-        metrics["training/episode_return"] = jnp.where(
-            episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
-        ts = carry.train_state
-        metrics["training/finite_critic"] = _all_finite(
-            (per_step["critic_loss"], ts.critic_params, ts.target_critic_params))
-        metrics["training/finite_actor"] = _all_finite(
-            (per_step["actor_loss"], ts.actor_params, ts.target_actor_params))
-        metrics["env_steps"] = carry.env_steps
-        return carry, metrics
+        return carry, chunk_metrics(carry, per_step)
 
     def evaluate(carry: TrainingCarry, key):
         trace_counts["evaluate"] += 1
         return evaluate_params(carry.train_state.actor_params, carry.train_state.critic_params,
-                               clipped_at(carry.env_steps), key)
+                               steps.clipped_at(carry.env_steps), key)
 
     if config.num_seeds > 1:  # independent agents side by side in one program: a leading seed axis
         init, warmup, train_chunk = jax.vmap(init), jax.vmap(warmup), jax.vmap(train_chunk)
@@ -152,11 +118,110 @@ def make_train(config) -> Trainer:
         shardings = carry_shardings(jax.eval_shape(init, initial_key(config)), mesh)
         carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
+    train_chunk = jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
     return Trainer(init=jax.jit(init, **carry_layout),
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
-                   train_chunk=jax.jit(train_chunk, donate_argnums=0, **chunk_layout),
+                   train_chunk=train_chunk,
+                   compile_chunk=lambda carry: train_chunk.lower(carry).compile(),
                    evaluate=jax.jit(evaluate), learner=learner, venv=venv,
                    trace_counts=trace_counts)
+
+
+@dataclasses.dataclass(frozen=True)
+class LearningSteps:
+    """The env-independent pieces of a training step, shared by the MJX and the host trainers.
+
+    - `init(key, learner_key, env_state) -> carry`: fresh networks (from `learner_key`) and an
+      empty buffer; `key` becomes the carry's key;
+    - `random_action(carry) -> (carry, action)`: uniform in [-1, 1] (warmup);
+    - `act(carry, obs) -> (carry, action, update_key)`: the target actor pi(s; phi-) (Algorithm 1
+      acts with the target actor), plus `explore_noise` if set;
+    - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
+    - `learn(carry, update_key) -> (carry, metrics)`: `updates_per_env_step` gradient steps on
+      batches from the buffer, at the K of eq. 23 for the carry's step count.
+    """
+
+    init: Callable
+    random_action: Callable
+    act: Callable
+    store: Callable
+    learn: Callable
+    clipped_at: Callable
+
+
+def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
+    action_size = learner.action_size
+
+    def clipped_at(env_steps):
+        return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
+                                            config.k_start, config.k_end, config.k_decay)
+
+    def init(key, learner_key, env_state) -> TrainingCarry:
+        return TrainingCarry(
+            train_state=learner.init(learner_key),
+            buffer=replay_buffer.init_buffer(config.buffer_size, learner.obs_size, action_size),
+            env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32))
+
+    def random_action(carry: TrainingCarry):
+        key, action_key = jax.random.split(carry.key)
+        action = jax.random.uniform(action_key, (config.num_envs, action_size),
+                                    minval=-1.0, maxval=1.0)
+        return carry.replace(key=key), action
+
+    def act(carry: TrainingCarry, obs):
+        key, act_key, update_key = jax.random.split(carry.key, 3)
+        action = learner.policy(carry.train_state.target_actor_params, obs)
+        if config.explore_noise > 0:
+            noise = config.explore_noise * jax.random.normal(act_key, action.shape)
+            action = jnp.clip(action + noise, -1.0, 1.0)
+        return carry.replace(key=key), action, update_key
+
+    def store(carry: TrainingCarry, transition) -> TrainingCarry:
+        return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
+                             env_steps=carry.env_steps + config.num_envs)
+
+    def sgd_step(train_state, batch, key, num_clipped):
+        if mesh is not None:  # each device computes the loss of its part of the batch
+            batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
+        return learner.update(train_state, batch, key, num_clipped)
+
+    def learn(carry: TrainingCarry, update_key):
+        num_clipped = clipped_at(carry.env_steps)
+        sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(
+            jax.random.split(update_key, config.updates_per_env_step)), 1, 0)
+        # All of this env step's batches are drawn up front (the buffer does not change between
+        # its gradient steps), so the update loop never holds the buffer: one gather, no copies.
+        with jax.named_scope("replay_sample"):
+            batches = jax.vmap(lambda k: replay_buffer.sample(carry.buffer, k, config.batch_size))(
+                sample_keys)
+        train_state, metrics = jax.lax.scan(
+            lambda ts, xs: sgd_step(ts, *xs, num_clipped), carry.train_state, (batches, update_keys))
+        metrics = jax.tree.map(jnp.mean, metrics)
+        metrics["num_clipped"] = num_clipped
+        return carry.replace(train_state=train_state), metrics
+
+    return LearningSteps(init=init, random_action=random_action, act=act, store=store,
+                         learn=learn, clipped_at=clipped_at)
+
+
+def chunk_metrics(carry: TrainingCarry, per_step: dict) -> dict:
+    """A chunk's logged metrics from its per-env-step ones (leading axis = env step): means, the
+    last K, the episodes that ended and their mean return, finiteness flags, the step count."""
+    per_step = dict(per_step)
+    episodes = jnp.sum(per_step.pop("episode_count"))
+    return_sum = jnp.sum(per_step.pop("episode_return_sum"))
+    metrics = {f"training/{name}": jnp.mean(value) for name, value in per_step.items()}
+    metrics["training/num_clipped"] = per_step["num_clipped"][-1]
+    metrics["training/episodes"] = episodes
+    metrics["training/episode_return"] = jnp.where(
+        episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
+    ts = carry.train_state
+    metrics["training/finite_critic"] = _all_finite(
+        (per_step["critic_loss"], ts.critic_params, ts.target_critic_params))
+    metrics["training/finite_actor"] = _all_finite(
+        (per_step["actor_loss"], ts.actor_params, ts.target_actor_params))
+    metrics["env_steps"] = carry.env_steps
+    return metrics
 
 
 def initial_key(config) -> jax.Array:

@@ -1,0 +1,124 @@
+"""The trainer for `gym:` environments: gymnasium steps on the host, everything else stays jitted.
+
+Per vectorised env step: one jitted `act` (target actor), the host env step, then the jitted,
+donated `store` (replay insert) and `learn` (`updates_per_env_step` fused gradient steps), the same
+functions the MJX trainer scans over. The run state is the same `TrainingCarry`, with no env state in it: the
+gymnasium envs live on the host, so a resumed run restores the learner, buffer, key and counters
+exactly and starts fresh episodes.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kdac_jax.evaluation import episode_metrics
+from kdac_jax.host_envs import HostVectorEnv
+from kdac_jax.learner import make_learner
+from kdac_jax.replay_buffer import Transition
+from kdac_jax.trainer import Trainer, TrainingCarry, chunk_metrics, make_learning_steps
+
+EVAL_SEED_OFFSET = 10_000  # evaluation envs draw their resets apart from the training envs'
+
+
+def make_host_train(config) -> Trainer:
+    """`make_train` for a `gym:` env: the same Trainer interface (see `kdac_jax.trainer`)."""
+    venv = HostVectorEnv(config.env, config.num_envs, config.episode_length, config.seed)
+    eval_venv = HostVectorEnv(config.env, config.eval_episodes, config.episode_length,
+                              config.seed + EVAL_SEED_OFFSET)
+    learner = make_learner(config, venv.obs_size, venv.action_size)
+    steps = make_learning_steps(config, learner)
+    trace_counts = {"warmup": 0, "train_chunk": 0, "act": 0, "evaluate": 0}
+
+    def counted(name, fn):
+        def traced(*args):
+            trace_counts[name] += 1
+            return fn(*args)
+        return traced
+
+    # `act` and `random_action` hand back only the new key: a jitted function that returned the
+    # (undonated) carry would copy the whole replay buffer every env step.
+    random_action = jax.jit(lambda carry: key_and(*steps.random_action(carry)))
+    store = jax.jit(steps.store, donate_argnums=0)
+    act = jax.jit(counted("act", lambda carry, obs: key_and(*steps.act(carry, obs))))
+    learn = jax.jit(counted("train_chunk", steps.learn), donate_argnums=0)
+    summarize = jax.jit(chunk_metrics)
+
+    def act_and_score(actor_params, critic_params, obs, num_clipped):
+        action = learner.policy(actor_params, obs)
+        return action, learner.q_clip(critic_params, obs, action, num_clipped)
+
+    act_and_score = jax.jit(counted("evaluate", act_and_score))
+
+    def init(key) -> TrainingCarry:
+        key, learner_key, _ = jax.random.split(key, 3)
+        venv.reset(config.seed)
+        return jax.jit(steps.init)(key, learner_key, None)
+
+    def warmup(carry: TrainingCarry) -> TrainingCarry:
+        trace_counts["warmup"] += 1
+        for _ in range(config.warmup_env_steps):
+            key, action = random_action(carry)
+            carry = carry.replace(key=key)
+            transition, *_ = venv.step(np.asarray(action))
+            carry = store(carry, transition)
+        return carry
+
+    def run_chunk(carry: TrainingCarry, act_fn, learn_fn):
+        per_step, returns, episodes = [], 0.0, 0
+        for _ in range(config.chunk_env_steps):
+            key, action, update_key = act_fn(carry, venv.obs)
+            carry = carry.replace(key=key)
+            transition, done, _, ended = venv.step(np.asarray(action))
+            carry, metrics = learn_fn(store(carry, transition), update_key)
+            per_step.append(metrics)
+            returns, episodes = returns + float(ended.sum()), episodes + int(done.sum())
+        stacked = jax.tree.map(lambda *x: np.stack(x), *jax.device_get(per_step))
+        stacked["episode_count"] = np.array([episodes], np.int32)
+        stacked["episode_return_sum"] = np.array([returns], np.float32)
+        return carry, summarize(carry, stacked)
+
+    def train_chunk(carry: TrainingCarry):
+        return run_chunk(carry, act, learn)
+
+    def compile_chunk(carry: TrainingCarry):
+        """Compiles `act` and `learn` ahead of time for this run's shapes; returns the chunk."""
+        rows = lambda *shape: jax.ShapeDtypeStruct((config.num_envs, *shape), jnp.float32)
+        obs_size, action_size = venv.obs_size, venv.action_size
+        transition = Transition(obs=rows(obs_size), action=rows(action_size), reward=rows(),
+                                next_obs=rows(obs_size), terminated=rows())
+        act_compiled = act.lower(carry, transition.obs).compile()
+        update_key = jax.eval_shape(steps.act, carry, transition.obs)[2]
+        learn_compiled = learn.lower(carry, update_key).compile()
+        return lambda c: run_chunk(c, act_compiled, learn_compiled)
+
+    def evaluate(carry: TrainingCarry, key):
+        """`eval_episodes` deterministic episodes in parallel, scored as the MJX evaluator does."""
+        ts = carry.train_state
+        num_clipped = steps.clipped_at(carry.env_steps)
+        obs = eval_venv.reset(int(jax.random.randint(key, (), 0, 2**31 - 1)))
+        shape = (config.episode_length, config.eval_episodes)
+        rewards, alive_steps, q = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+        alive = np.ones(config.eval_episodes)
+        terminated = np.zeros(config.eval_episodes)
+        for t in range(config.episode_length):
+            action, q_t = jax.device_get(act_and_score(ts.actor_params, ts.critic_params, obs,
+                                                       num_clipped))
+            transition, done, term, _ = eval_venv.step(action)
+            rewards[t], alive_steps[t], q[t] = transition.reward, alive, q_t
+            terminated = np.where(alive > 0, term.astype(float), terminated)
+            alive = alive * (1.0 - done)
+            obs = eval_venv.obs
+            if not alive.any():
+                break
+        return episode_metrics(jnp.asarray(rewards), jnp.asarray(alive_steps),
+                               jnp.asarray(terminated), jnp.asarray(q), config.discount)
+
+    return Trainer(init=init, warmup=warmup, train_chunk=train_chunk, compile_chunk=compile_chunk,
+                   evaluate=evaluate, learner=learner, venv=venv, trace_counts=trace_counts)
+
+
+
+def key_and(carry: TrainingCarry, *outputs):
+    return (carry.key, *outputs)
