@@ -4,10 +4,14 @@
 #   bash bench/gpu_suite.sh env kdac_sac_64 kdac_sac_1024
 set -u
 out=${OUT:-bench/results}
-mkdir -p "$out"
+mkdir -p "$out" && out=$(cd "$out" && pwd)
 cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 run() { local name=$1 limit=$2; shift 2; echo "== $name"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
+# a timed run of the real trainer (train.py); its log and summary are copied to $out/<name>.*
+train_run() { local name=$1 limit=$2; shift 2; echo "== $name"; local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
+  (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
+  cp "$dir/metrics.jsonl" "$out/$name.metrics.jsonl" 2>/dev/null; cp "$dir/summary.json" "$out/$name.summary.json" 2>/dev/null; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
 for s in $sections; do
   case $s in
@@ -20,6 +24,8 @@ for s in $sections; do
     env_walker) run env_walker 100 env_throughput.py --envs walker2d --num_envs 64,1024,4096 --steps 200 ;;
     scaling) n=$(python -c 'import jax; print(jax.local_device_count())')
       for d in 1 2 4 8; do [ "$d" -le "$n" ] && run "scaling_$d" 200 train_throughput.py --env ant --num_envs 4096 --updates_per_env_step 16 --batch_size 4096 --chunk_env_steps 20 --seconds 15 --algos kdac --num_devices "$d"; done ;;
+    ant_1e6) train_run ant_1e6 590 --env ant --num_envs 64 --total_steps 1000000 ;;  # paper settings
+    gym_halfcheetah) train_run gym_halfcheetah 400 --env gym:HalfCheetah-v5 --total_steps ${GYM_STEPS:-100000} --eval_every 25000 ;;
     *) echo "unknown section $s" ;;
   esac
 done

@@ -37,7 +37,9 @@ def nan_injecting_make_train(from_env_steps: int, part: str):
             carry = carry.replace(train_state=carry.train_state.replace(**{field: params}))
             return trainer.train_chunk.__wrapped__(carry)
 
-        return dataclasses.replace(trainer, train_chunk=jax.jit(poisoned_chunk))
+        poisoned = jax.jit(poisoned_chunk)
+        return dataclasses.replace(trainer, train_chunk=poisoned,
+                                   compile_chunk=lambda carry: poisoned.lower(carry).compile())
 
     return make
 
