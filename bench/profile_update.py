@@ -96,8 +96,15 @@ def main():
                               update_ratio=args.updates_per_env_step / args.num_envs,
                               log_every=args.chunk_env_steps * args.num_envs,
                               **{name: parse_value(name, text) for name, text in fields.items()}))
+    setup, t = {}, time.perf_counter()
     trainer = make_train(config)
-    carry = block(trainer.warmup(trainer.init(jax.random.PRNGKey(0))))
+    setup["make_train_s"] = time.perf_counter() - t
+    init, setup["init_compile_s"] = timed_compile(trainer.init, jax.random.PRNGKey(0))
+    carry = block(init(jax.random.PRNGKey(0)))
+    warmup, setup["warmup_compile_s"] = timed_compile(trainer.warmup, carry)
+    t = time.perf_counter()
+    carry = block(warmup(carry))
+    setup["warmup_run_s"] = time.perf_counter() - t
     chunk, compile_s = timed_compile(trainer.train_chunk, carry)
     carry, _ = block(chunk(carry))
     chunks, t = 0, time.perf_counter()
@@ -114,11 +121,12 @@ def main():
     trace_file = next(trace_dir.rglob("perfetto_trace.json.gz"))
     summary = kernel_summary(trace_file, args.profiled_chunks * updates_per_chunk, args.top)
     row = {"label": args.label, "env": args.env, "num_envs": args.num_envs,
-           "updates_per_env_step": config.updates_per_env_step, "compile_s": compile_s,
+           "updates_per_env_step": config.updates_per_env_step, "compile_s": compile_s, **setup,
            "updates_per_s": updates_per_s, "us_per_update": 1e6 / updates_per_s, **summary}
     print(f"{args.label}: {updates_per_s:,.0f} updates/s = {1e6 / updates_per_s:.0f} us/update; "
           f"device busy {summary['busy_us_per_update']:.0f} us/update in "
-          f"{summary['launches_per_update']:.0f} launches", flush=True)
+          f"{summary['launches_per_update']:.0f} launches; chunk compile {compile_s:.1f} s, setup "
+          + ", ".join(f"{k} {v:.1f}" for k, v in setup.items()), flush=True)
     for k in summary["top_kernels"][:12]:
         print(f"  {k['share']:6.1%} {k['us'] / max(args.profiled_chunks * updates_per_chunk, 1):7.1f} us/upd"
               f" x{k['launches']:6d}  {k['name'][:90]}")
