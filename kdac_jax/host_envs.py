@@ -28,15 +28,16 @@ def _gymnasium():
     return gymnasium
 
 
-def make_gym_env(name: str, episode_length: int):
-    """One gymnasium env by `gym:<id>` name, with `episode_length` as its time limit."""
+def make_gym_env(name: str, episode_length: int, **kwargs):
+    """One gymnasium env by `gym:<id>` name, with `episode_length` as its time limit; `kwargs` go to
+    `gymnasium.make` (e.g. render_mode="rgb_array")."""
     gym = _gymnasium()
     env_id = name[len(PREFIX):]
     if env_id not in gym.registry:
         raise ConfigError(f"env={name!r} is not a registered gymnasium environment; the paper's tasks: "
                           + ", ".join(PREFIX + t for t in PAPER_TASKS))
     try:
-        env = gym.make(env_id, max_episode_steps=episode_length)
+        env = gym.make(env_id, max_episode_steps=episode_length, **kwargs)
     except Exception as err:  # a registered id whose package is missing (e.g. box2d) lands here
         raise ConfigError(f"env={name!r} cannot be created: {err}") from None
     obs_space, action_space = env.observation_space, env.action_space

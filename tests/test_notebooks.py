@@ -64,3 +64,21 @@ def test_notebook_renders_a_mujoco_rollout(tmp_path, monkeypatch):
 
 def test_there_is_a_notebook():
     assert NOTEBOOKS
+
+
+def test_notebook_restores_evaluates_and_renders_a_gym_run(tmp_path, monkeypatch):
+    """A host-stepped gymnasium run through the same notebook (Box2D renders without OpenGL)."""
+    pytest.importorskip("gymnasium")
+    config = tiny_config(env="gym:BipedalWalker-v3", num_envs=1, update_ratio=1.0,
+                         output_dir=str(tmp_path / "runs"), run_name="gym", total_steps=300,
+                         warmup_steps=200, episode_length=50, log_every=100, eval_every=100,
+                         eval_episodes=2)
+    run_dir = runner.new_run_dir(config)
+    runner.train(config, run_dir, progress=False)
+    text = execute(NOTEBOOKS[0], run_dir, tmp_path / "out", monkeypatch)
+    assert "gym:BipedalWalker-v3 obs 24 actions 4" in text and "return over 8 episodes" in text
+    assert "rendering is not available" not in text, text
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(tmp_path / "out" / "rollout.gif")
+    assert len(frames) > 1 and frames[0].shape[:2] == (400, 600)
