@@ -45,3 +45,16 @@ def test_brax_sac_run_logs_curves_our_plots_read(tmp_path):
     steps, values = group_curves([out], "eval/episode_return")
     assert values.shape == (2, len(steps)) and len(steps) == 3
     assert np.all(np.isfinite(values))
+
+
+def test_profile_script_times_traces_and_summarises(tmp_path):
+    out = tmp_path / "profile.json"
+    run("profile_update.py", "--env", "point_mass", "--num_envs", "4", "--updates_per_env_step", "2",
+        "--chunk_env_steps", "5", "--seconds", "0.5", "--label", "cpu", "--trace_dir",
+        str(tmp_path / "trace"), "--out", str(out), "--set", "num_quantiles=4", "mc_samples=2",
+        "batch_size=16", "warmup_steps=64")
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["label"] == "cpu" and row["updates_per_s"] > 0 and row["compile_s"] > 0
+    assert {"make_train_s", "init_compile_s", "warmup_compile_s", "warmup_run_s"} <= set(row)
+    assert any(lane.startswith("/host:CPU") for lane in row["lanes"])  # the trace was read
+    assert list((tmp_path / "trace").rglob("perfetto_trace.json.gz"))

@@ -84,6 +84,17 @@ def test_no_recompilation_across_chunks():
     assert int(carry.train_state.grad_steps) == 300  # one update per transition
 
 
+def test_several_host_envs_and_update_ratio():
+    """Two envs stepped in lock-step, one gradient step per vectorised step (update_ratio 0.5)."""
+    config = make_config({"env": "gym:Swimmer-v5", **TINY, "num_envs": 2, "update_ratio": 0.5})
+    trainer = make_train(config)
+    carry = trainer.train_chunk(trainer.warmup(trainer.init(initial_key(config))))[0]
+    assert int(carry.env_steps) == 300 and int(carry.buffer.size) == 300
+    assert int(carry.train_state.grad_steps) == 50  # 50 vectorised steps x 1 update
+    rows = np.asarray(carry.buffer.data.obs[:300])
+    assert not np.allclose(rows[0::2], rows[1::2])  # the two envs are different episodes
+
+
 def test_resume_restores_learner_and_buffer(tmp_path):
     config = make_config({"env": "gym:Swimmer-v5", **TINY, "output_dir": str(tmp_path),
                           "run_name": "r"})
