@@ -1,0 +1,95 @@
+"""Gradient-update throughput of learner variants side by side in one process: no env and no replay
+buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what differs is the update.
+
+  python bench/update_variants.py --base OLD/kdac_jax/learner.py --out FILE
+Variants: the current learner in float32 and with `target_dtype=bfloat16`, and, with --base, an
+earlier `learner.py` (loaded from its file; it must work with this checkout's other modules).
+"""
+
+import argparse
+import dataclasses
+import importlib.util
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from common import timed_compile, write_results
+from kdac_jax import learner as learner_lib
+from kdac_jax.config import make_config
+from kdac_jax.replay_buffer import Transition
+
+
+def random_batches(key, count, batch_size, obs_size, action_size) -> Transition:
+    keys = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(keys[0], (count, batch_size, obs_size)),
+                      action=jax.random.uniform(keys[1], (count, batch_size, action_size),
+                                                minval=-1, maxval=1),
+                      reward=jax.random.normal(keys[2], (count, batch_size)),
+                      next_obs=jax.random.normal(keys[3], (count, batch_size, obs_size)),
+                      terminated=jnp.zeros((count, batch_size)))
+
+
+def time_updates(learner, batches, num_clipped, repeats) -> dict:
+    keys = jax.random.split(jax.random.PRNGKey(1), batches.reward.shape[0])
+
+    def run(state):
+        body = lambda s, xs: (learner.update(s, xs[0], xs[1], num_clipped)[0], None)
+        return jax.lax.scan(body, state, (batches, keys))[0]
+
+    state = learner.init(jax.random.PRNGKey(0))
+    compiled, compile_s = timed_compile(jax.jit(run), state)
+    state = jax.block_until_ready(compiled(state))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state = jax.block_until_ready(compiled(state))
+        times.append(time.perf_counter() - t)
+    seconds = statistics.median(times)
+    finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.critic_params))
+    return {"compile_s": compile_s, "updates_per_s": batches.reward.shape[0] / seconds,
+            "us_per_update": 1e6 * seconds / batches.reward.shape[0],
+            "spread": (max(times) - min(times)) / seconds, "critic_finite": finite}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--obs_size", type=int, default=27, help="27 = brax MJX ant")
+    parser.add_argument("--action_size", type=int, default=8)
+    parser.add_argument("--updates", type=int, default=500, help="updates per timed scan")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--base", default=None, help="an earlier learner.py to compare with")
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="config fields (paper settings otherwise), e.g. num_quantiles=8")
+    parser.add_argument("--out", default="bench/results/update_variants.json")
+    args = parser.parse_args()
+    from kdac_jax.config import parse_value
+    fields = dict(item.split("=", 1) for item in args.set)
+    config = make_config({"env": "ant", **{k: parse_value(k, v) for k, v in fields.items()}})
+    batches = random_batches(jax.random.PRNGKey(2), args.updates, config.batch_size,
+                             args.obs_size, args.action_size)
+    num_clipped = jnp.int32(int(config.k_start * config.num_quantiles))
+    variants = {"current_fp32": learner_lib.make_learner(config, args.obs_size, args.action_size),
+                "current_bf16_target": learner_lib.make_learner(
+                    dataclasses.replace(config, target_dtype="bfloat16"), args.obs_size,
+                    args.action_size)}
+    if args.base:
+        spec = importlib.util.spec_from_file_location("base_learner", args.base)
+        base = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(base)
+        variants = {"base_fp32": base.make_learner(config, args.obs_size, args.action_size),
+                    **variants}
+    rows = []
+    for name, learner in variants.items():
+        rows.append({"variant": name, "batch_size": config.batch_size,
+                     "num_quantiles": config.num_quantiles, "mc_samples": config.mc_samples,
+                     **time_updates(learner, batches, num_clipped, args.repeats)})
+        print(f"{name:>20}: {rows[-1]['updates_per_s']:8,.0f} updates/s "
+              f"({rows[-1]['us_per_update']:.0f} us), compile {rows[-1]['compile_s']:.1f} s, "
+              f"spread {rows[-1]['spread']:.1%}", flush=True)
+    write_results(args.out, rows, "update_variants")
+
+
+if __name__ == "__main__":
+    main()
