@@ -68,17 +68,16 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         if not config.kl_regularization:
             q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
             return losses.distributional_td_target(q_next, batch.reward, discount)
-        # One target-critic pass for both states: rows [0, B) hold s with a and the n samples around
-        # a, rows [B, 2B) hold s' with a' and the n samples around a'. Column 0 of the s' rows (a'
-        # itself) is not in eq. 25; computing it costs 1 / (2n + 2) extra and saves a second pass.
-        anchors = jnp.concatenate([batch.action, next_action])
-        actions = jnp.concatenate([anchors[:, None], sample_mc_actions(
-            key, anchors, config.mc_samples, config.mc_noise_mean, config.mc_noise_std,
-            config.mc_clip_actions)], axis=1)
-        q = critic_at_samples(target_critic_params, jnp.concatenate([batch.obs, batch.next_obs]),
-                              actions, jnp.dtype(config.target_dtype))
-        q_s, q_next = jnp.split(q, 2)
-        return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next[:, 1:], batch.reward,
+        dtype = jnp.dtype(config.target_dtype)
+        key_s, key_next = jax.random.split(key)
+        mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
+                  std=config.mc_noise_std, clip=config.mc_clip_actions)
+        actions_s = jnp.concatenate(
+            [batch.action[:, None], sample_mc_actions(key_s, batch.action, **mc)], axis=1)
+        q_s = critic_at_samples(target_critic_params, batch.obs, actions_s, dtype)
+        q_next_mc = critic_at_samples(target_critic_params, batch.next_obs,
+                                      sample_mc_actions(key_next, next_action, **mc), dtype)
+        return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next_mc, batch.reward,
                                             discount, config.eta)
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped):

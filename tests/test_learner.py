@@ -62,11 +62,12 @@ def test_bellman_target_equals_per_sample_loop(setup):
     key = jax.random.PRNGKey(3)
     got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key)
 
+    key_s, key_next = jax.random.split(key)
+    mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean, std=config.mc_noise_std,
+              clip=True)
+    a_mc = sample_mc_actions(key_s, batch.action, **mc)
     next_action = actor.apply(state.target_actor_params, batch.next_obs)
-    # the learner draws the noise of both action sets in one call: rows of a, then rows of a'
-    a_mc, a_next_mc = jnp.split(sample_mc_actions(
-        key, jnp.concatenate([batch.action, next_action]), config.mc_samples, config.mc_noise_mean,
-        config.mc_noise_std, True), 2)
+    a_next_mc = sample_mc_actions(key_next, next_action, **mc)
     q = lambda o, a: np.asarray(critic.apply(state.target_critic_params, o, a))
     q_s_mc = np.stack([q(batch.obs, a_mc[:, j]) for j in range(config.mc_samples)], 1)
     q_next_mc = np.stack([q(batch.next_obs, a_next_mc[:, j]) for j in range(config.mc_samples)], 1)
