@@ -18,7 +18,7 @@ profile() {  # label, code root, extra args...
      $args --label "$label" --out "$out/profile_$label.json" "$@" 2>&1 | quiet)
 }
 [ -n "${BASE:-}" ] && profile base "$(cd "$BASE" && pwd)"
-profile fused "$root"
-profile fused_bf16 "$root" --set target_dtype=bfloat16
+profile current "$root"
+profile current_bf16 "$root" --set target_dtype=bfloat16
 XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
-  profile fused_cmdbuf "$root"
+  profile current_cmdbuf "$root"
