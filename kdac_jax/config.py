@@ -101,6 +101,9 @@ class KDACConfig:
     """Newest checkpoints kept on disk."""
     checkpoint_buffer: bool = True
     """Include the replay buffer in checkpoints (needed for an exact resume)."""
+    compilation_cache_dir: str = ""
+    """Folder for JAX's persistent compilation cache: a later run of the same shapes and settings
+    (another seed, a resume) loads its compiled programs instead of compiling again; empty: off."""
     output_dir: str = "runs"
     """Folder under which each run gets its own directory."""
     run_name: str = ""

@@ -107,6 +107,8 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     Raises NonFiniteError when training diverges; the last good checkpoint stays on disk.
     """
     run_dir = pathlib.Path(run_dir)
+    if config.compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
     trainer = make_train(config)
     start = time.time()
     carry = trainer.init(initial_key(config))

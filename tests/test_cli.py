@@ -52,3 +52,18 @@ def test_tiny_run_writes_config_logs_checkpoints_and_summary(tmp_path):
 def test_in_process_main_matches_cli_contract(tmp_path, capsys):
     assert cli.main([*TINY_FLAGS, "--output_dir", str(tmp_path), "--num_envs", "-4"]) == 2
     assert "num_envs=-4 is invalid" in capsys.readouterr().err
+
+
+def test_compilation_cache_is_written_then_reused(tmp_path):
+    """A second run of the same shapes with another seed loads the cached programs: same files,
+    none added, and it still trains."""
+    cache = tmp_path / "xla"
+    flags = [*TINY_FLAGS, "--output_dir", str(tmp_path), "--compilation_cache_dir", str(cache)]
+    first = run_cli(*flags, "--run_name", "a")
+    assert first.returncode == 0, first.stderr
+    entries = sorted(p.name for p in cache.iterdir())
+    assert any(name.startswith("jit_train_chunk-") for name in entries)
+    second = run_cli(*flags, "--run_name", "b", "--seed", "1")
+    assert second.returncode == 0, second.stderr
+    assert sorted(p.name for p in cache.iterdir()) == entries  # every program came from the cache
+    assert second.stdout.strip().splitlines()[-1].startswith("done: 600 env steps")
