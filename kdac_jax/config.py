@@ -167,6 +167,9 @@ class KDACConfig:
         if self.env.startswith("gym:"):  # host envs: one agent on the default device
             need(self.num_seeds == 1, "num_seeds", "must be 1 for a gym: environment")
             need(self.num_devices in (0, 1), "num_devices", "must be 0 or 1 for a gym: environment")
+        cache = pathlib.Path(self.compilation_cache_dir)
+        need(not self.compilation_cache_dir or not cache.exists() or cache.is_dir(),
+             "compilation_cache_dir", "must be a directory, or a path where one can be made")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
         return self
