@@ -66,8 +66,7 @@ class HostVectorEnv:
 
     def __init__(self, name: str, num_envs: int, episode_length: int, seed: int):
         gym = _gymnasium()
-        make_gym_env(name, episode_length).close()  # clear errors before the vector env is built
-        self.num_envs, self.episode_length = num_envs, episode_length
+        self.num_envs = num_envs
         self.envs = gym.vector.SyncVectorEnv(
             [lambda: make_gym_env(name, episode_length)] * num_envs,
             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)

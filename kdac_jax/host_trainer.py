@@ -2,12 +2,10 @@
 
 Per vectorised env step: one jitted `act` (target actor), the host env step, then the jitted,
 donated `store` (replay insert) and `learn` (`updates_per_env_step` fused gradient steps), the same
-functions the MJX trainer scans over. The run state is the same `TrainingCarry`, with no env state in it: the
-gymnasium envs live on the host, so a resumed run restores the learner, buffer, key and counters
+functions the MJX trainer scans over. The run state is the same `TrainingCarry`, with no env state
+in it: the gymnasium envs live on the host, so a resumed run restores the learner, buffer, key and counters
 exactly and starts fresh episodes.
 """
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +35,9 @@ def make_host_train(config) -> Trainer:
             return fn(*args)
         return traced
 
-    # `act` and `random_action` hand back only the new key: a jitted function that returned the
-    # (undonated) carry would copy the whole replay buffer every env step.
-    random_action = jax.jit(lambda carry: key_and(*steps.random_action(carry)))
+    random_action = jax.jit(steps.random_action)
     store = jax.jit(steps.store, donate_argnums=0)
-    act = jax.jit(counted("act", lambda carry, obs: key_and(*steps.act(carry, obs))))
+    act = jax.jit(counted("act", steps.act))
     learn = jax.jit(counted("train_chunk", steps.learn), donate_argnums=0)
     summarize = jax.jit(chunk_metrics)
 
@@ -117,8 +113,3 @@ def make_host_train(config) -> Trainer:
 
     return Trainer(init=init, warmup=warmup, train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate, learner=learner, venv=venv, trace_counts=trace_counts)
-
-
-
-def key_and(carry: TrainingCarry, *outputs):
-    return (carry.key, *outputs)

@@ -54,12 +54,12 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     actor, critic = make_networks(config, action_size)
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
 
-    def critic_at_samples(params, obs, actions, dtype=jnp.float32):
+    def critic_at_samples(params, obs, actions):
         """Critic at one state per row and n actions per row, vmapped over the sample axis, computed
-        in `dtype`: [B, n, N] float32."""
-        params, obs = jax.tree.map(lambda x: x.astype(dtype), (params, obs))
-        q = jax.vmap(lambda a: critic.apply(params, obs, a.astype(dtype)), in_axes=1,
-                     out_axes=1)(actions)
+        in the dtype of `params`: [B, n, N] float32."""
+        dtype = jax.tree.leaves(params)[0].dtype
+        q = jax.vmap(lambda a: critic.apply(params, obs.astype(dtype), a.astype(dtype)),
+                     in_axes=1, out_axes=1)(actions)
         return q.astype(jnp.float32)
 
     def bellman_target(target_actor_params, target_critic_params, batch: Transition, key):
@@ -68,15 +68,15 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         if not config.kl_regularization:
             q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
             return losses.distributional_td_target(q_next, batch.reward, discount)
-        dtype = jnp.dtype(config.target_dtype)
+        params = jax.tree.map(lambda x: x.astype(config.target_dtype), target_critic_params)
         key_s, key_next = jax.random.split(key)
         mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
                   std=config.mc_noise_std, clip=config.mc_clip_actions)
         actions_s = jnp.concatenate(
             [batch.action[:, None], sample_mc_actions(key_s, batch.action, **mc)], axis=1)
-        q_s = critic_at_samples(target_critic_params, batch.obs, actions_s, dtype)
-        q_next_mc = critic_at_samples(target_critic_params, batch.next_obs,
-                                      sample_mc_actions(key_next, next_action, **mc), dtype)
+        q_s = critic_at_samples(params, batch.obs, actions_s)
+        q_next_mc = critic_at_samples(params, batch.next_obs,
+                                      sample_mc_actions(key_next, next_action, **mc))
         return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next_mc, batch.reward,
                                             discount, config.eta)
 

@@ -43,7 +43,8 @@ def write_atomic(path: pathlib.Path, text: str) -> None:
 
 def new_run_dir(config) -> pathlib.Path:
     """Creates this run's directory with its resolved config; refuses one that holds anything."""
-    name = config.run_name or f"{config.env.replace(':', '-')}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    env = config.env.replace(":", "-")  # gym:Ant-v5 -> gym-Ant-v5
+    name = config.run_name or f"{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = pathlib.Path(config.output_dir) / name
     if run_dir.exists() and any(run_dir.iterdir()):
         raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "

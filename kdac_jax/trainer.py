@@ -86,16 +86,16 @@ def make_train(config) -> Trainer:
         trace_counts["warmup"] += 1
 
         def random_step(carry, _):
-            carry, action = steps.random_action(carry)
-            carry, transition, _ = collect(carry, action)
+            key, action = steps.random_action(carry)
+            carry, transition, _ = collect(carry.replace(key=key), action)
             return steps.store(carry, transition), None
 
         carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
         return carry
 
     def env_step(carry: TrainingCarry, _):
-        carry, action, update_key = steps.act(carry, carry.env_state.brax_state.obs)
-        carry, transition, stats = collect(carry, action)
+        key, action, update_key = steps.act(carry, carry.env_state.brax_state.obs)
+        carry, transition, stats = collect(carry.replace(key=key), action)
         carry, metrics = steps.learn(steps.store(carry, transition), update_key)
         metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
         return carry, metrics
@@ -133,9 +133,11 @@ class LearningSteps:
 
     - `init(key, learner_key, env_state) -> carry`: fresh networks (from `learner_key`) and an
       empty buffer; `key` becomes the carry's key;
-    - `random_action(carry) -> (carry, action)`: uniform in [-1, 1] (warmup);
-    - `act(carry, obs) -> (carry, action, update_key)`: the target actor pi(s; phi-) (Algorithm 1
+    - `random_action(carry) -> (key, action)`: uniform in [-1, 1] (warmup);
+    - `act(carry, obs) -> (key, action, update_key)`: the target actor pi(s; phi-) (Algorithm 1
       acts with the target actor), plus `explore_noise` if set;
+    (both return the carry's next key rather than the carry: on the host path a jitted function
+    that returned the undonated carry would copy the whole replay buffer every env step);
     - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
     - `learn(carry, update_key) -> (carry, metrics)`: `updates_per_env_step` gradient steps on
       batches from the buffer, at the K of eq. 23 for the carry's step count.
@@ -166,7 +168,7 @@ def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
         key, action_key = jax.random.split(carry.key)
         action = jax.random.uniform(action_key, (config.num_envs, action_size),
                                     minval=-1.0, maxval=1.0)
-        return carry.replace(key=key), action
+        return key, action
 
     def act(carry: TrainingCarry, obs):
         key, act_key, update_key = jax.random.split(carry.key, 3)
@@ -174,7 +176,7 @@ def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
         if config.explore_noise > 0:
             noise = config.explore_noise * jax.random.normal(act_key, action.shape)
             action = jnp.clip(action + noise, -1.0, 1.0)
-        return carry.replace(key=key), action, update_key
+        return key, action, update_key
 
     def store(carry: TrainingCarry, transition) -> TrainingCarry:
         return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
