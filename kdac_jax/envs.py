@@ -72,12 +72,21 @@ def check_env_name(name: str) -> None:
                           f"or gym:<id> for a gymnasium env (e.g. gym:HalfCheetah-v5)")
 
 
+def observation_size(env: Env) -> int:
+    """The env's observation size from the shapes of a traced reset.
+
+    Brax's `env.observation_size` runs `reset` eagerly, op by op, which compiles about a thousand
+    one-op programs for an MJX env (about 19 s on a 2-core CPU); tracing it compiles nothing.
+    """
+    return jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+
+
 def env_sizes(config) -> tuple[int, int]:
     """(observation size, action size) of the config's env, MJX or `gym:`."""
     if is_host_env(config.env):
         return host_env_sizes(config.env)
     env = make_env(config.env, config.backend)
-    return env.observation_size, env.action_size
+    return observation_size(env), env.action_size
 
 
 @struct.dataclass
@@ -106,7 +115,7 @@ class VectorEnv:
 
     @property
     def obs_size(self) -> int:
-        return self.env.observation_size
+        return observation_size(self.env)
 
     @property
     def action_size(self) -> int:
