@@ -30,6 +30,15 @@ def num_clipped_quantiles(step, total_steps, num_quantiles, k_start, k_end, deca
     return jnp.floor(fraction * num_quantiles).astype(jnp.int32)
 
 
+def sort_quantiles(values):
+    """Ascending along the last axis, the order the sorted quantile index of eqs. 21 and 25 refers to.
+
+    Unstable: tied quantiles hold equal values, so their order cannot change the result, and a stable
+    sort would carry an extra index operand through every compare.
+    """
+    return jnp.sort(values, axis=-1, stable=False)
+
+
 def boltzmann_softmax(values, eta, axis):
     """Boltzmann softmax operator of eq. 27: sum over `axis` of softmax(eta * values) * values.
 
@@ -58,9 +67,12 @@ def kl_regularized_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta):
     chex.assert_equal_shape([q_s_mc, q_next_mc])
     chex.assert_equal_shape_prefix([q_sa, q_s_mc, reward, discount], 1)
     chex.assert_equal(q_sa.shape[-1], q_s_mc.shape[-1])
-    b_s = boltzmann_softmax(jnp.sort(q_s_mc, axis=-1), eta, axis=1)
-    b_next = boltzmann_softmax(jnp.sort(q_next_mc, axis=-1), eta, axis=1)
-    return jnp.sort(q_sa, axis=-1) - b_s + reward[:, None] + discount[:, None] * b_next
+    # one sort for all 1 + 2n rows of each sample
+    num_samples = q_s_mc.shape[1]
+    ranked = sort_quantiles(jnp.concatenate([q_sa[:, None], q_s_mc, q_next_mc], axis=1))
+    b_s = boltzmann_softmax(ranked[:, 1:1 + num_samples], eta, axis=1)
+    b_next = boltzmann_softmax(ranked[:, 1 + num_samples:], eta, axis=1)
+    return ranked[:, 0] - b_s + reward[:, None] + discount[:, None] * b_next
 
 
 def distributional_td_target(q_next, reward, discount):
@@ -77,7 +89,7 @@ def distributional_td_target(q_next, reward, discount):
     """
     chex.assert_rank([q_next, reward, discount], [2, 1, 1])
     chex.assert_equal_shape_prefix([q_next, reward, discount], 1)
-    return reward[:, None] + discount[:, None] * jnp.sort(q_next, axis=-1)
+    return reward[:, None] + discount[:, None] * sort_quantiles(q_next)
 
 
 def _kept_mask(num_quantiles, num_clipped):
@@ -109,7 +121,7 @@ def clipped_quantile_huber_loss(quantiles, target, num_clipped, kappa=1.0):
     chex.assert_rank([quantiles, target], 2)
     chex.assert_equal_shape([quantiles, target])
     num_quantiles = quantiles.shape[-1]
-    theta = jnp.sort(quantiles, axis=-1)
+    theta = sort_quantiles(quantiles)
     tau = (2.0 * jnp.arange(num_quantiles) + 1.0) / (2.0 * num_quantiles)
     u = jax.lax.stop_gradient(target)[:, None, :] - theta[:, :, None]  # [B, i, j]
     rho = jnp.abs(tau[None, :, None] - (u < 0.0)) * huber(u, kappa)
@@ -133,4 +145,4 @@ def clipped_mean(quantiles, num_clipped):
     num_quantiles = quantiles.shape[-1]
     kept = _kept_mask(num_quantiles, num_clipped)
     num_kept = jnp.asarray(num_quantiles - num_clipped, jnp.float32)
-    return jnp.sum(jnp.sort(quantiles, axis=-1) * kept, axis=-1) / num_kept
+    return jnp.sum(sort_quantiles(quantiles) * kept, axis=-1) / num_kept
