@@ -112,4 +112,5 @@ def make_host_train(config) -> Trainer:
                                jnp.asarray(terminated), jnp.asarray(q), config.discount)
 
     return Trainer(init=init, warmup=warmup, train_chunk=train_chunk, compile_chunk=compile_chunk,
-                   evaluate=evaluate, learner=learner, venv=venv, trace_counts=trace_counts)
+                   evaluate=evaluate, compile_evaluate=lambda carry, key: evaluate,  # host loop
+                   learner=learner, venv=venv, trace_counts=trace_counts)

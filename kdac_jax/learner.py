@@ -55,11 +55,11 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
 
     def critic_at_samples(params, obs, actions):
-        """Critic at one state per row and n actions per row, vmapped over the sample axis, computed
-        in the dtype of `params`: [B, n, N] float32."""
+        """Critic at one state per row and n actions per row, computed in the dtype of `params`:
+        obs [R, O], actions [R, n, A] -> [R, n, N] float32. The state broadcasts against the
+        actions (networks.QuantileCritic), so the output comes out in this layout, untransposed."""
         dtype = jax.tree.leaves(params)[0].dtype
-        q = jax.vmap(lambda a: critic.apply(params, obs.astype(dtype), a.astype(dtype)),
-                     in_axes=1, out_axes=1)(actions)
+        q = critic.apply(params, obs[:, None].astype(dtype), actions.astype(dtype))
         return q.astype(jnp.float32)
 
     def bellman_target(target_actor_params, target_critic_params, batch: Transition, key):
@@ -72,13 +72,15 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         key_s, key_next = jax.random.split(key)
         mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
                   std=config.mc_noise_std, clip=config.mc_clip_actions)
-        actions_s = jnp.concatenate(
-            [batch.action[:, None], sample_mc_actions(key_s, batch.action, **mc)], axis=1)
-        q_s = critic_at_samples(params, batch.obs, actions_s)
-        q_next_mc = critic_at_samples(params, batch.next_obs,
-                                      sample_mc_actions(key_next, next_action, **mc))
-        return losses.kl_regularized_target(q_s[:, 0], q_s[:, 1:], q_next_mc, batch.reward,
-                                            discount, config.eta)
+        # One target-critic pass for both states: rows [0, B) hold s with a and the n actions
+        # sampled around a, rows [B, 2B) hold s' with a' and the n actions sampled around a'.
+        # Column 0 of the s' rows is not in eq. 25; it costs 1 / (2n + 2) more rows and lets the
+        # pass and the sort run once (measured faster on the GPU: docs/BENCHMARKS.md).
+        anchors = lambda a, k: jnp.concatenate([a[:, None], sample_mc_actions(k, a, **mc)], axis=1)
+        q_s, q_next = jnp.split(critic_at_samples(
+            params, jnp.concatenate([batch.obs, batch.next_obs]),
+            jnp.concatenate([anchors(batch.action, key_s), anchors(next_action, key_next)])), 2)
+        return losses.kl_regularized_target(q_s, q_next, batch.reward, discount, config.eta)
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped):
         with jax.named_scope("bellman_target"):

@@ -48,31 +48,33 @@ def boltzmann_softmax(values, eta, axis):
     return jnp.sum(weights * values, axis=axis)
 
 
-def kl_regularized_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta):
+def kl_regularized_target(q_s, q_next, reward, discount, eta):
     """KL-regularised distributional Bellman target, eq. 25 with eq. 27, per sorted quantile index.
 
     T_i = theta_i(s, a) - B_eta theta_i(s) + r + discount * B_eta theta_i(s').
 
+    Both states come in one layout, so that the learner computes them in one target-critic pass and
+    this function sorts them in one call (the sort is the largest kernel of an update on the GPU,
+    docs/BENCHMARKS.md).
+
     Args:
-      q_sa: [B, N] target-critic quantiles at (s, a), unsorted.
-      q_s_mc: [B, n, N] target-critic quantiles at the n actions sampled around a (eq. 26).
-      q_next_mc: [B, n, N] target-critic quantiles at the n actions sampled around a' = pi(s'; phi-).
+      q_s: [B, 1 + n, N] target-critic quantiles, unsorted: column 0 at (s, a), columns 1..n at the
+        n actions sampled around a (eq. 26).
+      q_next: [B, 1 + n, N] the same at s': columns 1..n at the n actions sampled around
+        a' = pi(s'; phi-); column 0 (at a' itself) is not part of eq. 25 and is ignored.
       reward: [B].
       discount: [B], gamma, or 0 where s' is terminal.
       eta: Boltzmann temperature (KL regularisation strength).
     Returns:
       [B, N] target indexed by sorted quantile index.
     """
-    chex.assert_rank([q_sa, q_s_mc, q_next_mc, reward, discount], [2, 3, 3, 1, 1])
-    chex.assert_equal_shape([q_s_mc, q_next_mc])
-    chex.assert_equal_shape_prefix([q_sa, q_s_mc, reward, discount], 1)
-    chex.assert_equal(q_sa.shape[-1], q_s_mc.shape[-1])
-    # one sort for all 1 + 2n rows of each sample
-    num_samples = q_s_mc.shape[1]
-    ranked = sort_quantiles(jnp.concatenate([q_sa[:, None], q_s_mc, q_next_mc], axis=1))
-    b_s = boltzmann_softmax(ranked[:, 1:1 + num_samples], eta, axis=1)
-    b_next = boltzmann_softmax(ranked[:, 1 + num_samples:], eta, axis=1)
-    return ranked[:, 0] - b_s + reward[:, None] + discount[:, None] * b_next
+    chex.assert_rank([q_s, q_next, reward, discount], [3, 3, 1, 1])
+    chex.assert_equal_shape([q_s, q_next])
+    chex.assert_equal_shape_prefix([q_s, reward, discount], 1)
+    ranked_s, ranked_next = jnp.split(sort_quantiles(jnp.concatenate([q_s, q_next])), 2)
+    b_s = boltzmann_softmax(ranked_s[:, 1:], eta, axis=1)
+    b_next = boltzmann_softmax(ranked_next[:, 1:], eta, axis=1)
+    return ranked_s[:, 0] - b_s + reward[:, None] + discount[:, None] * b_next
 
 
 def distributional_td_target(q_next, reward, discount):

@@ -4,6 +4,7 @@ Every schedule (evaluation, checkpoints, eval keys) is a function of the carry's
 a resumed run repeats exactly what an uninterrupted one does.
 """
 
+import concurrent.futures
 import json
 import os
 import pathlib
@@ -116,18 +117,24 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     if resume and checkpoint.latest_step(run_dir) is None:
         resume = False  # no checkpoint yet: the run restarts from scratch
         _keep_metrics_up_to(run_dir, 0)
-    if resume:  # nothing in run_dir changes unless the restore succeeds
-        carry = checkpoint.restore(run_dir, carry, config)
-        write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
-        _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
-    else:
-        carry = trainer.warmup(carry)
+    # The chunk and the evaluation compile in threads (XLA releases the GIL) while the warmup
+    # compiles and runs here: 33 s instead of 45 s for the three on the GPU (docs/BENCHMARKS.md).
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
+                          carry)
+    t0 = time.time()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        chunk_compiled = pool.submit(trainer.compile_chunk, shapes)
+        evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, _eval_key(config, 0))
+        if resume:  # nothing in run_dir changes unless the restore succeeds
+            carry = checkpoint.restore(run_dir, carry, config)
+            write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
+            _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
+        else:
+            carry = trainer.warmup(carry)
+        train_chunk, evaluate = chunk_compiled.result(), evaluate_compiled.result()
+    compile_s = time.time() - t0  # warmup (or restore) included
     checkpointer = checkpoint.Checkpointer(run_dir, config)
     log = MetricsLog(run_dir)
-
-    t0 = time.time()
-    train_chunk = trainer.compile_chunk(carry)
-    compile_s = time.time() - t0
 
     chunk_steps = config.chunk_env_steps * config.num_envs
     warmup_total = config.warmup_env_steps * config.num_envs
@@ -149,7 +156,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
             chunks += 1
             _check_finite(metrics, env_steps, saved_at)
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
-                metrics.update(jax.device_get(trainer.evaluate(carry, _eval_key(config, env_steps))))
+                metrics.update(jax.device_get(evaluate(carry, _eval_key(config, env_steps))))
             metrics = _over_seeds(metrics, config.num_seeds)
             if "eval/episode_return" in metrics:
                 last_eval = float(metrics["eval/episode_return"])
@@ -217,5 +224,5 @@ def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:
 def final_line(summary: dict) -> str:
     ret = summary["eval/episode_return"]
     return (f"done: {summary['env_steps']} env steps in {summary['wall_s']:.1f} s "
-            f"(compile {summary['compile_s']:.1f} s), final eval return "
+            f"(compile and warmup {summary['compile_s']:.1f} s), final eval return "
             f"{'n/a' if ret is None else f'{ret:.2f}'}, run dir {summary['run_dir']}")

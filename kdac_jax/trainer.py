@@ -40,6 +40,7 @@ class Trainer:
     train_chunk: Callable
     compile_chunk: Callable
     evaluate: Callable
+    compile_evaluate: Callable
     learner: Learner
     venv: VectorEnv
     trace_counts: dict
@@ -54,7 +55,10 @@ def make_train(config) -> Trainer:
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
       `compile_chunk(carry)` returns it compiled ahead of time;
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
-      critic's Q_clip at the visited state-actions against the discounted returns obtained.
+      critic's Q_clip at the visited state-actions against the discounted returns obtained;
+      `compile_evaluate(carry, key)` returns it compiled ahead of time.
+    The `compile_*` functions take concrete or abstract (`jax.ShapeDtypeStruct`) arguments, so they
+    can run in threads while the warmup runs (`kdac_jax.runner`).
 
     With `config.num_seeds` S > 1 each function maps over a leading seed axis of the carry, the keys
     (`initial_key`) and the metrics. With several devices the carry is sharded across them
@@ -119,12 +123,14 @@ def make_train(config) -> Trainer:
         carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
     train_chunk = jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
+    evaluate = jax.jit(evaluate)
     return Trainer(init=jax.jit(init, **carry_layout),
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
                    train_chunk=train_chunk,
                    compile_chunk=lambda carry: train_chunk.lower(carry).compile(),
-                   evaluate=jax.jit(evaluate), learner=learner, venv=venv,
-                   trace_counts=trace_counts)
+                   evaluate=evaluate,
+                   compile_evaluate=lambda carry, key: evaluate.lower(carry, key).compile(),
+                   learner=learner, venv=venv, trace_counts=trace_counts)
 
 
 @dataclasses.dataclass(frozen=True)

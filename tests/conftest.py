@@ -2,6 +2,8 @@ import os
 import sys
 import warnings
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(__file__))
 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
 
@@ -30,3 +32,17 @@ def cli_flags(**overrides) -> list[str]:
     values = {**TINY, **overrides}
     return [item for name, value in values.items() for item in (f"--{name}", text(value))] + [
         "--no_progress"]
+
+
+# numpy references of the paper's math (eqs. 25 and 27), shared by the loss and learner tests
+def np_boltzmann(values, eta, axis):
+    z = eta * values
+    w = np.exp(z - z.max(axis=axis, keepdims=True))
+    w /= w.sum(axis=axis, keepdims=True)
+    return (w * values).sum(axis=axis)
+
+
+def np_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta):
+    b_s = np_boltzmann(np.sort(q_s_mc, -1), eta, 1)
+    b_n = np_boltzmann(np.sort(q_next_mc, -1), eta, 1)
+    return np.sort(q_sa, -1) - b_s + reward[:, None] + discount[:, None] * b_n

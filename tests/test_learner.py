@@ -13,7 +13,7 @@ from kdac_jax.learner import make_learner, sample_mc_actions
 from kdac_jax.networks import make_networks
 from kdac_jax.replay_buffer import Transition
 
-from conftest import tiny_config
+from conftest import np_target, tiny_config
 
 OBS, ACT, B = 5, 3, 16
 
@@ -72,8 +72,8 @@ def test_bellman_target_equals_per_sample_loop(setup):
     q_s_mc = np.stack([q(batch.obs, a_mc[:, j]) for j in range(config.mc_samples)], 1)
     q_next_mc = np.stack([q(batch.next_obs, a_next_mc[:, j]) for j in range(config.mc_samples)], 1)
     discount = config.discount * (1 - np.asarray(batch.terminated))
-    want = losses.kl_regularized_target(q(batch.obs, batch.action), q_s_mc, q_next_mc,
-                                        np.asarray(batch.reward), discount, config.eta)
+    want = np_target(q(batch.obs, batch.action), q_s_mc, q_next_mc,
+                                 np.asarray(batch.reward), discount, config.eta)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
 
 

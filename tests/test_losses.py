@@ -7,6 +7,8 @@ import pytest
 
 from kdac_jax import losses
 
+from conftest import np_boltzmann, np_target
+
 RNG = np.random.default_rng(0)
 
 
@@ -14,13 +16,6 @@ def np_num_clipped(t, T, N, k_start, k_end, decay):
     frac = max(np.float32(k_start) - np.float32((k_start - k_end) / (T * decay)) * np.float32(t),
                np.float32(k_end))
     return int(np.floor(np.float32(frac) * np.float32(N)))
-
-
-def np_boltzmann(values, eta, axis):
-    z = eta * values
-    w = np.exp(z - z.max(axis=axis, keepdims=True))
-    w /= w.sum(axis=axis, keepdims=True)
-    return (w * values).sum(axis=axis)
 
 
 def np_huber(u, kappa):
@@ -72,38 +67,46 @@ def test_boltzmann_softmax_large_eta_is_finite_and_tends_to_max():
     np.testing.assert_allclose(out, values.max(1), rtol=1e-6)
 
 
-def np_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta):
-    b_s = np_boltzmann(np.sort(q_s_mc, -1), eta, 1)
-    b_n = np_boltzmann(np.sort(q_next_mc, -1), eta, 1)
-    return np.sort(q_sa, -1) - b_s + reward[:, None] + discount[:, None] * b_n
+def target_inputs(B, n, N):
+    """(q_sa, q_s_mc, q_next_mc) and the [B, 1 + n, N] layout kl_regularized_target takes, with a
+    column 0 at s' that eq. 25 does not use."""
+    q_sa, q_s_mc, q_next_mc, q_next_anchor = (RNG.normal(size=shape).astype(np.float32) for shape in
+                                              [(B, N), (B, n, N), (B, n, N), (B, N)])
+    q_s = np.concatenate([q_sa[:, None], q_s_mc], 1)
+    q_next = np.concatenate([q_next_anchor[:, None], q_next_mc], 1)
+    return (q_sa, q_s_mc, q_next_mc), (q_s, q_next)
 
 
 @pytest.mark.parametrize("eta", [0.5, 1.0, 50.0])
 def test_kl_regularized_target_matches_eq25_with_terminals(eta):
     B, n, N = 6, 5, 9
-    q_sa = RNG.normal(size=(B, N)).astype(np.float32)
-    q_s_mc = RNG.normal(size=(B, n, N)).astype(np.float32)
-    q_next_mc = RNG.normal(size=(B, n, N)).astype(np.float32)
+    parts, (q_s, q_next) = target_inputs(B, n, N)
     reward = RNG.normal(size=B).astype(np.float32)
     discount = np.where(np.arange(B) % 2 == 0, 0.99, 0.0).astype(np.float32)  # odd rows terminal
-    got = losses.kl_regularized_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta)
-    want = np_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta)
+    got = losses.kl_regularized_target(q_s, q_next, reward, discount, eta)
+    want = np_target(*parts, reward, discount, eta)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     # terminal rows ignore s' entirely
-    other_next = losses.kl_regularized_target(q_sa, q_s_mc, q_next_mc + 100.0, reward, discount, eta)
+    other_next = losses.kl_regularized_target(q_s, q_next + 100.0, reward, discount, eta)
     np.testing.assert_allclose(got[1::2], other_next[1::2], rtol=1e-6)
     assert not np.allclose(got[0::2], other_next[0::2])
 
 
+def test_kl_regularized_target_ignores_column_0_at_next_state():
+    _, (q_s, q_next) = target_inputs(3, 4, 5)
+    r, d = np.ones(3, np.float32), np.full(3, 0.9, np.float32)
+    moved = q_next.copy()
+    moved[:, 0] += 1e3
+    np.testing.assert_array_equal(losses.kl_regularized_target(q_s, q_next, r, d, 1.0),
+                                  losses.kl_regularized_target(q_s, moved, r, d, 1.0))
+
+
 def test_kl_regularized_target_sorts_inputs_itself():
-    B, n, N = 2, 3, 4
-    q_sa = RNG.normal(size=(B, N)).astype(np.float32)
-    q_s_mc = RNG.normal(size=(B, n, N)).astype(np.float32)
-    q_next_mc = RNG.normal(size=(B, n, N)).astype(np.float32)
-    r, d = np.ones(B, np.float32), np.full(B, 0.9, np.float32)
-    perm = RNG.permutation(N)
-    a = losses.kl_regularized_target(q_sa, q_s_mc, q_next_mc, r, d, 1.0)
-    b = losses.kl_regularized_target(q_sa[:, perm], q_s_mc[..., perm], q_next_mc[..., perm], r, d, 1.0)
+    _, (q_s, q_next) = target_inputs(2, 3, 4)
+    r, d = np.ones(2, np.float32), np.full(2, 0.9, np.float32)
+    perm = RNG.permutation(4)
+    a = losses.kl_regularized_target(q_s, q_next, r, d, 1.0)
+    b = losses.kl_regularized_target(q_s[..., perm], q_next[..., perm], r, d, 1.0)
     np.testing.assert_allclose(a, b, rtol=1e-6)
 
 
@@ -182,5 +185,8 @@ def test_shape_checks_reject_mismatched_inputs():
     with pytest.raises(AssertionError):
         losses.clipped_quantile_huber_loss(np.zeros((2, 4)), np.zeros((2, 5)), 0)
     with pytest.raises(AssertionError):
-        losses.kl_regularized_target(np.zeros((2, 4)), np.zeros((2, 3, 4)), np.zeros((2, 3, 4)),
-                                     np.zeros(3), np.zeros(2), 1.0)
+        losses.kl_regularized_target(np.zeros((2, 3, 4)), np.zeros((2, 3, 4)), np.zeros(3),
+                                     np.zeros(2), 1.0)
+    with pytest.raises(AssertionError):
+        losses.kl_regularized_target(np.zeros((2, 3, 4)), np.zeros((2, 2, 4)), np.zeros(2),
+                                     np.zeros(2), 1.0)
