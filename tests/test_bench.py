@@ -58,3 +58,17 @@ def test_profile_script_times_traces_and_summarises(tmp_path):
     assert {"make_train_s", "init_compile_s", "warmup_compile_s", "warmup_run_s"} <= set(row)
     assert any(lane.startswith("/host:CPU") for lane in row["lanes"])  # the trace was read
     assert list((tmp_path / "trace").rglob("perfetto_trace.json.gz"))
+
+
+def test_setup_time_script_compiles_serially_and_in_threads(tmp_path):
+    rows = {}
+    for mode in ("seq", "par"):
+        out = tmp_path / f"{mode}.json"
+        run("setup_time.py", "--mode", mode, "--env", "point_mass", "--num_envs", "4", "--out", str(out),
+            "--set", "num_quantiles=4", "mc_samples=2", "batch_size=16", "warmup_steps=64",
+            "buffer_size=1000", "actor_hidden=[16]", "critic_hidden=[16]")
+        rows[mode] = json.loads(out.read_text())["rows"][0]
+    for mode, row in rows.items():
+        parts = [row[f"{name}_compile_s"] for name in ("warmup", "train_chunk", "evaluate")]
+        assert row["mode"] == mode and all(p > 0 for p in parts)
+        assert row["compile_wall_s"] >= max(parts)
