@@ -74,8 +74,8 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
                   std=config.mc_noise_std, clip=config.mc_clip_actions)
         # One target-critic pass for both states: rows [0, B) hold s with a and the n actions
         # sampled around a, rows [B, 2B) hold s' with a' and the n actions sampled around a'.
-        # Column 0 of the s' rows is not in eq. 25; it costs 1 / (2n + 2) more rows and lets the
-        # pass and the sort run once (measured faster on the GPU: docs/BENCHMARKS.md).
+        # Column 0 of the s' rows is not in eq. 25; it costs 1 / (2n + 2) more rows and lets one
+        # pass serve both states (docs/BENCHMARKS.md).
         anchors = lambda a, k: jnp.concatenate([a[:, None], sample_mc_actions(k, a, **mc)], axis=1)
         q_s, q_next = jnp.split(critic_at_samples(
             params, jnp.concatenate([batch.obs, batch.next_obs]),

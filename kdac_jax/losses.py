@@ -53,9 +53,10 @@ def kl_regularized_target(q_s, q_next, reward, discount, eta):
 
     T_i = theta_i(s, a) - B_eta theta_i(s) + r + discount * B_eta theta_i(s').
 
-    Both states come in one layout, so that the learner computes them in one target-critic pass and
-    this function sorts them in one call (the sort is the largest kernel of an update on the GPU,
-    docs/BENCHMARKS.md).
+    Both states come in one layout, so that the learner computes them in one target-critic pass,
+    and each state's 1 + n rows are sorted in one call (the sorts are the largest kernels of an
+    update on the GPU). One sort over both states measured no faster on the GPU and 42 % slower on
+    a 2-core CPU (docs/BENCHMARKS.md).
 
     Args:
       q_s: [B, 1 + n, N] target-critic quantiles, unsorted: column 0 at (s, a), columns 1..n at the
@@ -71,7 +72,7 @@ def kl_regularized_target(q_s, q_next, reward, discount, eta):
     chex.assert_rank([q_s, q_next, reward, discount], [3, 3, 1, 1])
     chex.assert_equal_shape([q_s, q_next])
     chex.assert_equal_shape_prefix([q_s, reward, discount], 1)
-    ranked_s, ranked_next = jnp.split(sort_quantiles(jnp.concatenate([q_s, q_next])), 2)
+    ranked_s, ranked_next = sort_quantiles(q_s), sort_quantiles(q_next)
     b_s = boltzmann_softmax(ranked_s[:, 1:], eta, axis=1)
     b_next = boltzmann_softmax(ranked_next[:, 1:], eta, axis=1)
     return ranked_s[:, 0] - b_s + reward[:, None] + discount[:, None] * b_next
