@@ -13,19 +13,16 @@ Results of 2026-12-13 on an H200: bench/results/2026-12-13-h200-update_variants_
 import argparse
 import dataclasses
 import pathlib
-import statistics
 import sys
-import tempfile
-import time
 import types
 
 import jax
 import jax.numpy as jnp
 
 from common import write_results
-from update_variants import random_batches
-from profile_update import kernel_summary
-from kdac_jax.config import make_config
+from update_variants import random_batches, time_updates
+from kdac_jax.config import make_config, parse_value
+
 SORT_ONCE = '''        q_sorted = jnp.sort(jnp.concatenate([q_s, q_next_mc], axis=1), axis=-1)
         n = config.mc_samples
         b_s = losses.boltzmann_softmax(q_sorted[:, 1:1 + n], config.eta, axis=1)
@@ -69,33 +66,6 @@ def build(source, patch_names, learner_file=None):
     return load("learner_variant", src["learner"])
 
 
-def run_variant(learner, batches, num_clipped, repeats, unroll, trace):
-    keys = jax.random.split(jax.random.PRNGKey(1), batches.reward.shape[0])
-    def run(state):
-        body = lambda s, xs: (learner.update(s, xs[0], xs[1], num_clipped)[0], None)
-        return jax.lax.scan(body, state, (batches, keys), unroll=unroll)[0]
-    state = learner.init(jax.random.PRNGKey(0))
-    t = time.perf_counter(); compiled = jax.jit(run).lower(state).compile(); compile_s = time.perf_counter() - t
-    state = jax.block_until_ready(compiled(state))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter(); state = jax.block_until_ready(compiled(state)); times.append(time.perf_counter() - t)
-    s = statistics.median(times)
-    n = batches.reward.shape[0]
-    row = {"compile_s": compile_s, "updates_per_s": n / s, "us_per_update": 1e6 * s / n,
-           "spread": (max(times) - min(times)) / s,
-           "critic_finite": all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.critic_params)),
-           "critic_checksum": float(sum(jnp.sum(x) for x in jax.tree.leaves(state.critic_params)))}
-    if trace:
-        d = pathlib.Path(tempfile.mkdtemp())
-        with jax.profiler.trace(str(d), create_perfetto_trace=True):
-            state = jax.block_until_ready(compiled(state))
-        summ = kernel_summary(next(d.rglob("perfetto_trace.json.gz")), n, 25)
-        summ.pop("sample_events"); summ.pop("lanes")
-        row.update(summ)
-    return row
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--source", required=True, type=pathlib.Path,
@@ -110,42 +80,42 @@ def main():
     p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--out", default="bench/results/learner_variants.json")
     a = p.parse_args()
-    from kdac_jax.config import parse_value
     fields = dict(item.split("=", 1) for item in a.set)
     config = make_config({"env": "ant", **{k: parse_value(k, v) for k, v in fields.items()}})
     batches = random_batches(jax.random.PRNGKey(2), a.updates, config.batch_size, 27, 8)
     num_clipped = jnp.int32(int(config.k_start * config.num_quantiles))
     rows = []
-    for v in a.variants.split(","):
-        parts = v.split("+")
-        unroll = 1
-        cfg = config
-        learner_file = None
-        patches = []
-        for q in parts:
-            if q == "current": pass
-            elif q == "all": patches += ["sort_once", "flat_adam", "unstable"]
-            elif q == "bf16": cfg = dataclasses.replace(cfg, target_dtype="bfloat16")
-            elif q.startswith("unroll"): unroll = int(q[6:])
-            elif q == "one_pass": learner_file = a.one_pass_file
-            else: patches.append(q)
-        mod = build(a.source, patches, learner_file)
-        learner = mod.make_learner(cfg, 27, 8)
+    for variant in a.variants.split(","):
+        cfg, unroll, learner_file, patches = config, 1, None, []
+        for part in variant.split("+"):
+            if part == "all":
+                patches += ["sort_once", "flat_adam", "unstable"]
+            elif part == "bf16":
+                cfg = dataclasses.replace(cfg, target_dtype="bfloat16")
+            elif part.startswith("unroll"):
+                unroll = int(part[len("unroll"):])
+            elif part == "one_pass":
+                learner_file = a.one_pass_file
+            elif part != "current":
+                patches.append(part)
+        learner = build(a.source, patches, learner_file).make_learner(cfg, 27, 8)
         try:
-            row = {"variant": v, "label": a.label, **run_variant(learner, batches, num_clipped, a.repeats, unroll, a.trace)}
-        except Exception as e:  # keep the other variants
-            row = {"variant": v, "label": a.label, "error": repr(e)[:300]}
-        rows.append(row)
-        if "error" in row:
-            print(f"{a.label} {v:>28}: ERROR {row['error']}", flush=True); continue
-        extra = f" busy {row['busy_us_per_update']:.0f} us in {row['launches_per_update']:.0f} launches" if a.trace else ""
-        print(f"{a.label} {v:>28}: {row['updates_per_s']:8,.0f} upd/s ({row['us_per_update']:.0f} us) "
-              f"compile {row['compile_s']:.1f}s spread {row['spread']:.1%} chk {row['critic_checksum']:.4f}{extra}", flush=True)
-        if a.trace:
-            for k in row["top_kernels"][:8]:
-                print(f"      {k['share']:6.1%} {k['us']/a.updates:6.1f} us/upd x{k['launches']/a.updates:5.1f}/upd {k['name'][:80]}")
-            print("      scopes: " + ", ".join(f"{s['scope']} {s['share']:.0%} ({s['launches']/a.updates:.0f})" for s in row["scopes"]))
+            row = time_updates(learner, batches, num_clipped, a.repeats, unroll, 25 if a.trace else 0)
+        except Exception as err:  # keep the other variants
+            rows.append({"variant": variant, "label": a.label, "error": repr(err)[:300]})
+            print(f"{a.label} {variant:>28}: ERROR {rows[-1]['error']}", flush=True)
+            continue
+        rows.append({"variant": variant, "label": a.label, **row})
+        busy = (f" busy {row['busy_us_per_update']:.0f} us in {row['launches_per_update']:.0f} launches"
+                if a.trace else "")
+        print(f"{a.label} {variant:>28}: {row['updates_per_s']:8,.0f} upd/s ({row['us_per_update']:.0f} us)"
+              f" compile {row['compile_s']:.1f}s spread {row['spread']:.1%}"
+              f" chk {row['critic_checksum']:.4f}{busy}", flush=True)
+        for k in row.get("top_kernels", [])[:8]:
+            print(f"      {k['share']:6.1%} {k['us'] / a.updates:6.1f} us/upd "
+                  f"x{k['launches'] / a.updates:5.1f}/upd {k['name'][:80]}")
     write_results(a.out, rows, "variants")
+
 
 if __name__ == "__main__":
     main()

@@ -13,7 +13,7 @@ import jax
 
 from common import write_results
 from kdac_jax.config import make_config, parse_value
-from kdac_jax.trainer import initial_key, make_train
+from kdac_jax.trainer import abstract_like, initial_key, make_train
 
 
 def timed(job):
@@ -40,7 +40,7 @@ def main():
     t = time.perf_counter()
     carry = jax.block_until_ready(trainer.init(initial_key(config)))
     init_s = time.perf_counter() - t
-    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), carry)
+    shapes = abstract_like(carry)
     key = jax.random.PRNGKey(1)
     jobs = {"warmup": lambda: trainer.warmup.lower(shapes).compile(),
             "train_chunk": lambda: trainer.compile_chunk(shapes),

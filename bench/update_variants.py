@@ -9,13 +9,16 @@ earlier `learner.py` (loaded from its file; it must work with this checkout's ot
 import argparse
 import dataclasses
 import importlib.util
+import pathlib
 import statistics
+import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
 
 from common import timed_compile, write_results
+from profile_update import kernel_summary
 from kdac_jax import learner as learner_lib
 from kdac_jax.config import make_config
 from kdac_jax.replay_buffer import Transition
@@ -31,12 +34,14 @@ def random_batches(key, count, batch_size, obs_size, action_size) -> Transition:
                       terminated=jnp.zeros((count, batch_size)))
 
 
-def time_updates(learner, batches, num_clipped, repeats) -> dict:
+def time_updates(learner, batches, num_clipped, repeats, unroll=1, trace_top=0) -> dict:
+    """Median time of one `lax.scan` over `batches`; with `trace_top` > 0 also a traced further scan
+    with its GPU kernels summed (`profile_update.kernel_summary`, that many largest kernels)."""
     keys = jax.random.split(jax.random.PRNGKey(1), batches.reward.shape[0])
 
     def run(state):
         body = lambda s, xs: (learner.update(s, xs[0], xs[1], num_clipped)[0], None)
-        return jax.lax.scan(body, state, (batches, keys))[0]
+        return jax.lax.scan(body, state, (batches, keys), unroll=unroll)[0]
 
     state = learner.init(jax.random.PRNGKey(0))
     compiled, compile_s = timed_compile(jax.jit(run), state)
@@ -47,10 +52,21 @@ def time_updates(learner, batches, num_clipped, repeats) -> dict:
         state = jax.block_until_ready(compiled(state))
         times.append(time.perf_counter() - t)
     seconds = statistics.median(times)
-    finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.critic_params))
-    return {"compile_s": compile_s, "updates_per_s": batches.reward.shape[0] / seconds,
-            "us_per_update": 1e6 * seconds / batches.reward.shape[0],
-            "spread": (max(times) - min(times)) / seconds, "critic_finite": finite}
+    num_updates = batches.reward.shape[0]
+    critic = jax.tree.leaves(state.critic_params)
+    row = {"compile_s": compile_s, "updates_per_s": num_updates / seconds,
+           "us_per_update": 1e6 * seconds / num_updates,
+           "spread": (max(times) - min(times)) / seconds,
+           "critic_finite": all(bool(jnp.all(jnp.isfinite(x))) for x in critic),
+           "critic_checksum": float(sum(jnp.sum(x) for x in critic))}
+    if trace_top:
+        trace_dir = pathlib.Path(tempfile.mkdtemp(prefix="kdac_trace_"))
+        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+            jax.block_until_ready(compiled(state))
+        summary = kernel_summary(next(trace_dir.rglob("perfetto_trace.json.gz")), num_updates,
+                                 trace_top)
+        row.update({k: v for k, v in summary.items() if k not in ("sample_events", "lanes")})
+    return row
 
 
 def main():

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from kdac_jax import checkpoint
 from kdac_jax import config as config_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
-from kdac_jax.trainer import initial_key, make_train
+from kdac_jax.trainer import abstract_like, initial_key, make_train
 
 
 class NonFiniteError(RuntimeError):
@@ -119,8 +119,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
         _keep_metrics_up_to(run_dir, 0)
     # The chunk and the evaluation compile in threads (XLA releases the GIL) while the warmup
     # compiles and runs here: 33 s instead of 45 s for the three on the GPU (docs/BENCHMARKS.md).
-    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
-                          carry)
+    shapes = abstract_like(carry)
     t0 = time.time()
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         chunk_compiled = pool.submit(trainer.compile_chunk, shapes)

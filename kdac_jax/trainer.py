@@ -232,6 +232,11 @@ def chunk_metrics(carry: TrainingCarry, per_step: dict) -> dict:
     return metrics
 
 
+def abstract_like(tree):
+    """Shapes, dtypes and shardings of `tree`'s arrays, for the `compile_*` functions of a Trainer."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
+
+
 def initial_key(config) -> jax.Array:
     """The key `Trainer.init` takes: PRNGKey(seed), or with S seeds the stack of PRNGKey(seed + i),
     so that seed i of a multi-seed run is the single-seed run with seed + i."""
