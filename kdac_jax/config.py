@@ -87,7 +87,10 @@ class KDACConfig:
     huber_kappa: float = 1.0
     """kappa of the Huber loss (eq. 17)."""
     explore_noise: float = 0.0
-    """Std of Gaussian noise added to the acting target actor (the paper adds none)."""
+    """Std of Gaussian noise added to the acting actor's action (the paper adds none)."""
+    act_with: str = "target"
+    """Actor that collects experience: target, pi(s; phi-) as in the paper's Algorithm 1, or
+    online, pi(s; phi) as in DDPG and TD3."""
 
     log_every: int = 10_000
     """Environment steps per jitted training chunk; metrics are logged once per chunk."""
@@ -151,6 +154,7 @@ class KDACConfig:
         need(self.k_end <= self.k_start, "k_end", f"must be <= k_start={self.k_start}")
         need(self.mc_noise_std >= 0, "mc_noise_std", "must be >= 0")
         need(self.explore_noise >= 0, "explore_noise", "must be >= 0")
+        need(self.act_with in ("target", "online"), "act_with", "must be target or online")
         need(self.update_ratio > 0, "update_ratio", "must be > 0")
         need(abs(self.update_ratio * self.num_envs - self.updates_per_env_step) < 1e-9
              and self.updates_per_env_step >= 1, "update_ratio",

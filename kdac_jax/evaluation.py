@@ -28,7 +28,7 @@ def discounted_returns(rewards, alive, discount):
 
     def back(following, step):
         reward, alive_t = step
-        value = alive_t * (reward + discount * following)
+        value = jnp.where(alive_t > 0, reward + discount * following, 0.0)
         return value, value
 
     _, returns = jax.lax.scan(back, jnp.zeros(rewards.shape[1]), (rewards, alive), reverse=True)
@@ -83,11 +83,13 @@ def episode_metrics(rewards, alive, terminated, q, discount) -> dict:
       rewards: [T, E]; alive: [T, E] as in `discounted_returns`; terminated: [E] 1.0 where the
         episode terminated within the T steps; q: [T, E] the critic's Q_clip at each visited (s, a).
     """
-    episode_returns = jnp.sum(rewards * alive, axis=0)
+    # jnp.where, not a product: a NaN or Inf after an episode's end must not reach the metrics
+    episode_returns = jnp.sum(jnp.where(alive > 0, rewards, 0.0), axis=0)
     true_returns = discounted_returns(rewards, alive, discount)
     mask = untruncated_mask(alive, terminated, discount)
     count = jnp.sum(mask)
-    mean_over = lambda x: jnp.where(count > 0, jnp.sum(x * mask) / jnp.maximum(count, 1), jnp.nan)
+    mean_over = lambda x: jnp.where(
+        count > 0, jnp.sum(jnp.where(mask > 0, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
     return {"eval/episode_return": jnp.mean(episode_returns),
             "eval/episode_return_std": jnp.std(episode_returns),
             "eval/episode_length": jnp.mean(jnp.sum(alive, axis=0)),

@@ -21,25 +21,40 @@ class Actor(nn.Module):
         return jnp.tanh(nn.Dense(self.action_size)(x))
 
 
-class QuantileCritic(nn.Module):
-    """N quantile locations of Z(s, a): MLP on concat(s, a) with ReLU.
+class StateActionDense(nn.Module):
+    """A Dense layer on concat(s, a), applied as s @ W[:O] + a @ W[O:] + b.
 
-    The first layer is written as W_s s + W_a a + b, which equals a Dense layer on concat(s, a), so
-    `obs` [..., 1, O] broadcasts against `action` [..., n, A]: the state half of the first layer is
-    computed once per state rather than once per Monte-Carlo action.
+    W is one lecun_normal matrix over the concatenated fan-in O + A (what `nn.Dense` on the
+    concatenation draws, under the same name and key), so parameters and initial outputs are
+    those of the concatenated layer; only the application is split, so that `obs` [..., 1, O]
+    broadcasts against `action` [..., n, A] and the state half is computed once per state rather
+    than once per Monte-Carlo action.
     """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, obs, action):
+        obs_size = obs.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (obs_size + action.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        kernel, bias = kernel.astype(obs.dtype), bias.astype(obs.dtype)
+        return obs @ kernel[:obs_size] + action @ kernel[obs_size:] + bias
+
+
+class QuantileCritic(nn.Module):
+    """N quantile locations of Z(s, a): MLP on concat(s, a) with ReLU (first layer: StateActionDense)."""
 
     num_quantiles: int
     hidden: Sequence[int] = (256, 256)
 
     @nn.compact
     def __call__(self, obs, action):
-        x = nn.Dense(self.hidden[0], name="obs_in")(obs) + nn.Dense(
-            self.hidden[0], use_bias=False, name="action_in")(action)
-        x = nn.relu(x)
-        for width in self.hidden[1:]:
-            x = nn.relu(nn.Dense(width)(x))
-        return nn.Dense(self.num_quantiles)(x)
+        x = nn.relu(StateActionDense(self.hidden[0], name="Dense_0")(obs, action))
+        for i, width in enumerate(self.hidden[1:], start=1):
+            x = nn.relu(nn.Dense(width, name=f"Dense_{i}")(x))
+        return nn.Dense(self.num_quantiles, name=f"Dense_{len(self.hidden)}")(x)
 
 
 def make_networks(config, action_size: int):

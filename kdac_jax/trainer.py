@@ -141,7 +141,7 @@ class LearningSteps:
       empty buffer; `key` becomes the carry's key;
     - `random_action(carry) -> (key, action)`: uniform in [-1, 1] (warmup);
     - `act(carry, obs) -> (key, action, update_key)`: the target actor pi(s; phi-) (Algorithm 1
-      acts with the target actor), plus `explore_noise` if set;
+      acts with the target actor) or, with `act_with=online`, pi(s; phi), plus `explore_noise`;
     (both return the carry's next key rather than the carry: on the host path a jitted function
     that returned the undonated carry would copy the whole replay buffer every env step);
     - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
@@ -178,7 +178,9 @@ def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
 
     def act(carry: TrainingCarry, obs):
         key, act_key, update_key = jax.random.split(carry.key, 3)
-        action = learner.policy(carry.train_state.target_actor_params, obs)
+        ts = carry.train_state
+        params = ts.target_actor_params if config.act_with == "target" else ts.actor_params
+        action = learner.policy(params, obs)
         if config.explore_noise > 0:
             noise = config.explore_noise * jax.random.normal(act_key, action.shape)
             action = jnp.clip(action + noise, -1.0, 1.0)

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdac_jax.evaluation import discounted_returns, untruncated_mask
+from kdac_jax.evaluation import discounted_returns, episode_metrics, untruncated_mask
 from kdac_jax.trainer import make_train
 
 from conftest import tiny_config
@@ -43,3 +43,20 @@ def test_eval_logs_q_estimate_true_return_and_bias():
     assert result["eval/q_bias_states"] > 0
     # rewards of point_mass are in (0, 1]: the true discounted return is in (0, 1 / (1 - gamma)]
     assert 0.0 < result["eval/true_return"] <= 10.0
+
+
+def test_values_after_an_episode_ends_cannot_reach_the_metrics():
+    # column 1 terminates after step 1; after that its reward is NaN and the critic's Q is Inf
+    rewards = jnp.array([[1.0, 1.0], [2.0, 3.0], [3.0, jnp.nan], [4.0, jnp.nan]])
+    alive = jnp.array([[1.0, 1.0], [1.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
+    q = jnp.array([[5.0, 5.0], [5.0, 5.0], [5.0, jnp.inf], [5.0, jnp.inf]])
+    g = np.asarray(discounted_returns(rewards, alive, 0.5))
+    np.testing.assert_allclose(g[:, 1], [1 + 0.5 * 3, 3, 0, 0])
+    metrics = jax.device_get(episode_metrics(rewards, alive, jnp.array([0.0, 1.0]), q, 0.5))
+    np.testing.assert_allclose(metrics["eval/episode_return"], (10.0 + 4.0) / 2)
+    for key in ("eval/q_estimate", "eval/true_return", "eval/q_bias"):
+        assert np.isfinite(metrics[key]), key
+    # column 0 runs into the rollout's end too soon for an exact return (0.5^4 > 0.01): only
+    # column 1's two states are measured
+    assert metrics["eval/q_bias_states"] == 2
+    np.testing.assert_allclose(metrics["eval/q_estimate"], 5.0)
