@@ -29,6 +29,9 @@ for variant in "$@"; do
     n100) flags=(--num_quantiles 100) ;;                           # K >= 1 throughout
     ratio1) flags=(--update_ratio 1) ;;                            # 16 gradient steps per step
     one_env) flags=(--num_envs 1 --update_ratio 1) ;;              # the paper's regime
+    critic_ln) flags=(--critic_layer_norm true) ;;                # LayerNorm in the critic
+    ln) flags=(--critic_layer_norm true --actor_layer_norm true) ;;
+    actor_lr1e4) flags=(--actor_lr 1e-4) ;;
     ddpg) flags=(--num_quantiles 1 --k_start 0 --k_end 0 --kl_regularization false
                  --act_with online --explore_noise 0.1) ;;
     brax_sac)

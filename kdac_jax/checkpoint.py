@@ -15,7 +15,8 @@ from kdac_jax import config as config_lib
 
 # Fields that define what the saved state means: a resume must not change them.
 STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "num_seeds", "actor_hidden",
-                "critic_hidden", "num_quantiles", "buffer_size", "checkpoint_buffer")
+                "critic_hidden", "num_quantiles", "actor_layer_norm", "critic_layer_norm",
+                "buffer_size", "checkpoint_buffer")
 
 
 class CheckpointError(RuntimeError):
@@ -139,7 +140,7 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     config = load_config(run_dir, step)
     step = _require_step(run_dir, step)
     obs_size, action_size = env_sizes(config)
-    actor = Actor(action_size, tuple(config.actor_hidden))
+    actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
     template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))
     if config.num_seeds > 1:
         if not 0 <= seed_index < config.num_seeds:

@@ -4,7 +4,9 @@ validated once (before anything is compiled) with errors that name the field and
 import ast
 import dataclasses
 import inspect
+import math
 import pathlib
+import re
 import typing
 
 import yaml
@@ -14,6 +16,21 @@ CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
 
 class ConfigError(ValueError):
     """A configuration value is missing, mistyped or outside its allowed range."""
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 with YAML 1.2's floats: `3e-4` and `1e6` are numbers, not strings."""
+
+
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(r"""^[-+]?(?:
+    [0-9][0-9_]*\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[0-9][0-9_]*[eE][-+]?[0-9]+
+    |\.[0-9][0-9_]*(?:[eE][-+]?[0-9]+)?
+    |\.(?:inf|Inf|INF))$|^\.(?:nan|NaN|NAN)$""", re.X), list("-+0123456789."))
+
+
+def _yaml_load(text: str):
+    return yaml.load(text, Loader=_Loader)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +61,10 @@ class KDACConfig:
     """Hidden layer widths of the quantile critic MLP."""
     num_quantiles: int = 200
     """N, quantile locations output by the critic."""
+    actor_layer_norm: bool = False
+    """LayerNorm before each hidden ReLU of the actor (not in the paper)."""
+    critic_layer_norm: bool = False
+    """LayerNorm before each hidden ReLU of the critic (not in the paper)."""
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
@@ -135,6 +156,9 @@ class KDACConfig:
             if not ok:
                 raise ConfigError(f"{field}={getattr(self, field)!r} is invalid: {allowed}")
 
+        for field in (f.name for f in dataclasses.fields(self)):
+            value = getattr(self, field)
+            need(not isinstance(value, float) or math.isfinite(value), field, "must be finite")
         for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
                       "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes",
                       "checkpoint_every", "keep_checkpoints", "num_seeds"):
@@ -221,7 +245,7 @@ def parse_value(name: str, text: str):
     if name not in field_names():
         raise ConfigError(f"unknown config field {name!r}; known fields: {', '.join(field_names())}")
     try:
-        value = yaml.safe_load(text)
+        value = _yaml_load(text)
     except yaml.YAMLError as err:
         raise ConfigError(f"{name}={text!r} is not a valid value: {err}") from None
     return _coerce(name, value)
@@ -231,6 +255,8 @@ def _coerce(name: str, value):
     hint = typing.get_type_hints(KDACConfig)[name]
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if hint is int and isinstance(value, float) and value.is_integer():  # 1e6
+        return int(value)
     if hint is str and value is None:
         return ""
     if hint == tuple[int, ...] and isinstance(value, (list, tuple)):
@@ -251,7 +277,7 @@ def load_yaml(path) -> dict:
     """Reads a YAML mapping of config fields; unknown keys are errors, not ignored."""
     path = pathlib.Path(path)
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
+        raw = _yaml_load(path.read_text()) or {}
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
     except yaml.YAMLError as err:

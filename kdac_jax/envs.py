@@ -47,7 +47,52 @@ class PointMass(Env):
         return "jax"
 
 
-LOCAL_ENVS = {"point_mass": PointMass}
+class CartPole(Env):
+    """Cart-pole balancing with termination, a cheap test of what falling costs (Barto et al. 1983
+    dynamics, Euler steps of 0.02 s, as in gymnasium's CartPole-v1, with a continuous force).
+
+    obs = (x, x_dot, theta, theta_dot), action = force / 10 N in [-1, 1], reward 1 per step; the
+    episode terminates when the pole leans past 12 degrees or the cart leaves [-2.4, 2.4]. Uniform
+    random actions keep it up for about 20 steps; a policy that learnt to balance, to the time limit.
+    """
+
+    gravity, cart_mass, pole_mass, half_length, max_force, dt = 9.8, 1.0, 0.1, 0.5, 10.0, 0.02
+    max_angle, max_x = 12 * jnp.pi / 180, 2.4
+
+    def reset(self, rng) -> State:
+        obs = jax.random.uniform(rng, (4,), minval=-0.05, maxval=0.05)
+        zero = jnp.zeros(())
+        return State(pipeline_state=obs, obs=obs, reward=zero, done=zero)
+
+    def step(self, state: State, action) -> State:
+        x, x_dot, theta, theta_dot = state.pipeline_state
+        force = self.max_force * jnp.clip(action[0], -1.0, 1.0)
+        total_mass = self.cart_mass + self.pole_mass
+        cos, sin = jnp.cos(theta), jnp.sin(theta)
+        lean = (force + self.pole_mass * self.half_length * theta_dot**2 * sin) / total_mass
+        theta_acc = (self.gravity * sin - cos * lean) / (
+            self.half_length * (4.0 / 3.0 - self.pole_mass * cos**2 / total_mass))
+        x_acc = lean - self.pole_mass * self.half_length * theta_acc * cos / total_mass
+        obs = jnp.stack([x + self.dt * x_dot, x_dot + self.dt * x_acc,
+                         theta + self.dt * theta_dot, theta_dot + self.dt * theta_acc])
+        done = ((jnp.abs(obs[0]) > self.max_x) | (jnp.abs(obs[2]) > self.max_angle))
+        return state.replace(pipeline_state=obs, obs=obs, reward=jnp.ones(()),
+                             done=done.astype(jnp.float32))
+
+    @property
+    def observation_size(self) -> int:
+        return 4
+
+    @property
+    def action_size(self) -> int:
+        return 1
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+
+LOCAL_ENVS = {"point_mass": PointMass, "cartpole": CartPole}
 
 
 def available_envs() -> list[str]:

@@ -16,6 +16,9 @@ from kdac_jax import losses
 from kdac_jax.networks import init_params, make_networks
 from kdac_jax.replay_buffer import Transition
 
+SATURATED = 0.99
+"""|action| above which an action component counts as saturated (logged as action_saturation)."""
+
 
 @struct.dataclass
 class TrainState:
@@ -95,8 +98,11 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         return losses.clipped_mean(critic.apply(critic_params, obs, action), num_clipped)
 
     def actor_loss(actor_params, critic_params, obs, num_clipped):
-        q = q_clip(critic_params, obs, actor.apply(actor_params, obs), num_clipped)
-        return -jnp.mean(q), {"q_clip": jnp.mean(q)}
+        action = actor.apply(actor_params, obs)
+        q = q_clip(critic_params, obs, action, num_clipped)
+        # the share of action components pinned at a bound, where tanh passes almost no gradient
+        saturated = jnp.mean((jnp.abs(action) > SATURATED).astype(jnp.float32))
+        return -jnp.mean(q), {"q_clip": jnp.mean(q), "action_saturation": saturated}
 
     def init(key) -> TrainState:
         actor_params, critic_params = init_params(actor, critic, key, obs_size, action_size)

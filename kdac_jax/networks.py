@@ -7,18 +7,24 @@ import jax
 import jax.numpy as jnp
 
 
+def hidden_activation(x, layer_norm: bool, name: str):
+    """ReLU, after a LayerNorm when `layer_norm` is set (a deviation from the paper, off by default)."""
+    return nn.relu(nn.LayerNorm(name=name)(x) if layer_norm else x)
+
+
 class Actor(nn.Module):
     """Deterministic policy: MLP with ReLU, tanh output in [-1, 1]."""
 
     action_size: int
     hidden: Sequence[int] = (256, 256)
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs):
         x = obs
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return jnp.tanh(nn.Dense(self.action_size)(x))
+        for i, width in enumerate(self.hidden):
+            x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
+        return jnp.tanh(nn.Dense(self.action_size, name=f"Dense_{len(self.hidden)}")(x))
 
 
 class StateActionDense(nn.Module):
@@ -48,19 +54,22 @@ class QuantileCritic(nn.Module):
 
     num_quantiles: int
     hidden: Sequence[int] = (256, 256)
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
-        x = nn.relu(StateActionDense(self.hidden[0], name="Dense_0")(obs, action))
+        x = hidden_activation(StateActionDense(self.hidden[0], name="Dense_0")(obs, action),
+                              self.layer_norm, "norm_0")
         for i, width in enumerate(self.hidden[1:], start=1):
-            x = nn.relu(nn.Dense(width, name=f"Dense_{i}")(x))
+            x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
         return nn.Dense(self.num_quantiles, name=f"Dense_{len(self.hidden)}")(x)
 
 
 def make_networks(config, action_size: int):
     """Actor and critic modules sized from the config."""
-    return (Actor(action_size, tuple(config.actor_hidden)),
-            QuantileCritic(config.num_quantiles, tuple(config.critic_hidden)))
+    return (Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm),
+            QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
+                           config.critic_layer_norm))
 
 
 def init_params(actor: Actor, critic: QuantileCritic, key, obs_size: int, action_size: int):

@@ -51,7 +51,20 @@ BAD = [
     ({"actor_hidden": (0, 4)}, "actor_hidden"),
     ({"warmup_steps": 5000}, "warmup_steps=5000 is invalid: must be < total_steps=4000"),
     ({"target_dtype": "float16"}, "target_dtype='float16' is invalid: must be float32 or bfloat16"),
+    ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
+    ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
+    ({"act_with": "both"}, "act_with='both' is invalid: must be target or online"),
 ]
+
+
+def test_yaml_numbers_in_exponent_form_are_numbers(tmp_path):
+    assert parse_value("actor_lr", "3e-4") == 3e-4 and parse_value("actor_lr", "1.0e30") == 1e30
+    assert parse_value("total_steps", "1e6") == 1_000_000
+    assert isinstance(parse_value("total_steps", "1e6"), int)
+    path = tmp_path / "c.yaml"
+    path.write_text("critic_lr: 1e-3\ntotal_steps: 2e4\n")
+    config = make_config({"env": "point_mass"}, config_file=path)
+    assert config.critic_lr == 1e-3 and config.total_steps == 20_000
 
 
 @pytest.mark.parametrize("override,message", BAD)
