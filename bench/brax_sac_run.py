@@ -1,5 +1,5 @@
 """Brax SAC learning runs logged like ours (metrics.jsonl with `eval/episode_return`), so that
-`python -m kdac_jax.plots` compares them with KDAC runs. Paper settings passed explicitly (PEERS.md):
+`python -m kdac_jax.plots` compares them with KDAC runs. Paper settings passed explicitly (brax defaults: gamma 0.9, lr 1e-4):
   python bench/brax_sac_run.py --env ant --seeds 0,1,2 --total_steps 1000000 --out_dir runs/sac-ant
 """
 

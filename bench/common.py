@@ -67,7 +67,7 @@ def write_results(path, rows: list[dict], kind: str) -> None:
 
 
 def shim_device_put_replicated():
-    """Brax 0.14.2 calls jax.device_put_replicated, which jax >= 0.10 removed (PEERS.md)."""
+    """Brax 0.14.2 calls jax.device_put_replicated, which jax >= 0.10 removed."""
     def device_put_replicated(x, devices):
         return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices))), x)
     jax.device_put_replicated = device_put_replicated

@@ -21,7 +21,8 @@ def random_policy_return(config, episodes=64):
     step = jax.jit(jax.vmap(venv.env.step))
     for _ in range(config.episode_length):
         key, sub = jax.random.split(key)
-        brax_state = step(brax_state, jax.random.uniform(sub, (episodes, 2), minval=-1, maxval=1))
+        action = jax.random.uniform(sub, (episodes, venv.action_size), minval=-1, maxval=1)
+        brax_state = step(brax_state, action)
         total += alive * np.asarray(brax_state.reward)
         alive *= 1.0 - np.asarray(brax_state.done)
     return total.mean()
@@ -45,6 +46,26 @@ def test_learns_point_mass_far_above_random_policy():
     assert float(result["eval/episode_return"]) > random_return + 20.0, (result, random_return)
     assert trainer.trace_counts["train_chunk"] == 1  # no recompilation after the first chunk
     assert trainer.trace_counts["warmup"] == 1
+
+
+def test_learns_to_balance_cartpole_where_falling_ends_the_episode():
+    """Termination, as in MJX ant: the agent must learn what falling costs. Uniform random actions
+    keep the pole up about 28 of 200 steps; a policy whose actions saturate the wrong way (what the
+    paper's settings gave on 4 of 6 seeds at 10k steps) about 9."""
+    config = tiny_config(env="cartpole", num_envs=8, total_steps=20_000, warmup_steps=1000,
+                         batch_size=64, actor_hidden=(64, 64), critic_hidden=(64, 64),
+                         num_quantiles=16, mc_samples=8, episode_length=200, log_every=1000,
+                         buffer_size=20_000, eval_episodes=16)
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    for _ in range(19):
+        carry, metrics = trainer.train_chunk(carry)
+    assert int(metrics["env_steps"]) == 20_000
+    result = trainer.evaluate(carry, jax.random.PRNGKey(9))
+    random_return = random_policy_return(config)
+    assert 15.0 < random_return < 45.0, random_return
+    assert float(result["eval/episode_return"]) > random_return + 50.0, (result, random_return)
+    assert float(metrics["training/action_saturation"]) < 1.0
 
 
 def test_chunk_metrics_and_k_schedule():
