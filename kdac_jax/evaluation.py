@@ -11,6 +11,8 @@ from kdac_jax.envs import VectorEnv
 # A return measured from a state fewer than log(tol)/log(gamma) steps before the time limit misses
 # more than this fraction of its discount weight; such states are left out of the bias measurement.
 TRUNCATION_TOLERANCE = 0.01
+# eval/q_bias_before_fall measures the critic on the last this many states before a termination
+FALL_WINDOW = 20
 
 
 def discounted_returns(rewards, alive, discount):
@@ -90,10 +92,19 @@ def episode_metrics(rewards, alive, terminated, q, discount) -> dict:
     count = jnp.sum(mask)
     mean_over = lambda x: jnp.where(
         count > 0, jnp.sum(jnp.where(mask > 0, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
+    # the states of terminated episodes at most FALL_WINDOW steps before the terminal one
+    length = jnp.sum(alive, axis=0)
+    steps = jnp.arange(alive.shape[0])[:, None]
+    before_fall = alive * terminated[None, :] * (steps >= length[None, :] - FALL_WINDOW)
+    fall_count = jnp.sum(before_fall)
+    fall_bias = jnp.where(fall_count > 0, jnp.sum(jnp.where(
+        before_fall > 0, q - true_returns, 0.0)) / jnp.maximum(fall_count, 1), jnp.nan)
     return {"eval/episode_return": jnp.mean(episode_returns),
             "eval/episode_return_std": jnp.std(episode_returns),
             "eval/episode_length": jnp.mean(jnp.sum(alive, axis=0)),
             "eval/q_estimate": mean_over(q),
             "eval/true_return": mean_over(true_returns),
             "eval/q_bias": mean_over(q - true_returns),
-            "eval/q_bias_states": count}
+            "eval/q_bias_states": count,
+            "eval/q_bias_before_fall": fall_bias,
+            "eval/terminated_episodes": jnp.sum(terminated)}

@@ -60,3 +60,6 @@ def test_values_after_an_episode_ends_cannot_reach_the_metrics():
     # column 1's two states are measured
     assert metrics["eval/q_bias_states"] == 2
     np.testing.assert_allclose(metrics["eval/q_estimate"], 5.0)
+    # the states before column 1's termination: Q 5 against returns 2.5 and 3
+    np.testing.assert_allclose(metrics["eval/q_bias_before_fall"], ((5 - 2.5) + (5 - 3)) / 2)
+    assert metrics["eval/terminated_episodes"] == 1
