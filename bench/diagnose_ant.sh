@@ -26,6 +26,7 @@ for variant in "$@"; do
     online_noise) flags=(--act_with online --explore_noise 0.1) ;; # DDPG/TD3-style acting
     eta01) flags=(--eta 0.1) ;;
     eta5) flags=(--eta 5) ;;
+    smooth) flags=(--eta 0.1 --mc_noise_std 0.2 --act_with online --explore_noise 0.1) ;;  # TD3-like
     n100) flags=(--num_quantiles 100) ;;                           # K >= 1 throughout
     ratio1) flags=(--update_ratio 1) ;;                            # 16 gradient steps per step
     one_env) flags=(--num_envs 1 --update_ratio 1) ;;              # the paper's regime

@@ -11,7 +11,10 @@ import typing
 
 import yaml
 
-CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "configs"  # package data; configs/ links here
+PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gym:HalfCheetah-v5",
+               "gym:Walker2d-v5", "gym:Swimmer-v5", "gym:BipedalWalker-v3")
+"""Envs that ship a preset (the paper's Table III); a missing preset file for one is an error."""
 
 
 class ConfigError(ValueError):
@@ -294,8 +297,8 @@ def load_yaml(path) -> dict:
 def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
     """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < file < overrides.
 
-    The preset is chosen by the env named in the overrides (or in `config_file`); an env without a
-    preset file uses the defaults.
+    The preset is chosen by the env named in the overrides (or in `config_file`); the envs of
+    PRESET_ENVS must find theirs, any other env uses the defaults.
     """
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - set(field_names()))
@@ -303,7 +306,10 @@ def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
         raise ConfigError(f"unknown config fields {unknown}; known fields: {', '.join(field_names())}")
     from_file = load_yaml(config_file) if config_file else {}
     env = overrides.get("env", from_file.get("env", KDACConfig.env))
-    from_preset = load_yaml(preset_path(env)) if preset_path(env).exists() else {}
+    if env in PRESET_ENVS and not preset_path(env).is_file():
+        raise ConfigError(f"env={env!r}: its preset {str(preset_path(env))!r} is missing "
+                          "(a broken install?); reinstall kdac-jax")
+    from_preset = load_yaml(preset_path(env)) if preset_path(env).is_file() else {}
     values = {**from_preset, **from_file, **overrides}
     return KDACConfig(**values).validate()
 
