@@ -142,6 +142,9 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
                dynamic_ncols=True, desc=run_dir.name)
     saved_at = env_steps if resume else None  # env step of the newest checkpoint on disk
+    # wall_s of a record counts the whole run: earlier segments (before a resume) included
+    earlier = read_metrics(run_dir) if resume else []
+    wall_offset = (earlier[-1].get("wall_s") or 0.0) if earlier else 0.0
     last_eval, chunks, record = None, 0, {}
     interrupt = _StopOnSigint()
     try:
@@ -163,6 +166,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
             metrics["training/updates_per_s"] = (
                 config.num_seeds * config.chunk_env_steps * config.updates_per_env_step / elapsed)
             metrics["training/compile_s"] = compile_s
+            metrics["wall_s"] = wall_offset + time.time() - start
             record = log.write(env_steps, metrics)
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
