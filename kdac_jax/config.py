@@ -17,6 +17,9 @@ PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gy
 """Envs that ship a preset (the paper's Table III); a missing preset file for one is an error."""
 
 
+INT32_MAX = 2**31 - 1
+
+
 class ConfigError(ValueError):
     """A configuration value is missing, mistyped or outside its allowed range."""
 
@@ -167,6 +170,14 @@ class KDACConfig:
                       "checkpoint_every", "keep_checkpoints", "num_seeds"):
             need(getattr(self, field) > 0, field, "must be a positive integer")
         need(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
+        # the step counters and buffer indices are int32 on the device: refuse what would wrap
+        step_limit = INT32_MAX - self.log_every - self.num_envs
+        need(self.total_steps <= step_limit, "total_steps",
+             f"must be <= {step_limit:,} (the int32 step counter, less one chunk)")
+        need(self.buffer_size <= INT32_MAX - self.num_envs, "buffer_size",
+             f"must be <= {INT32_MAX - self.num_envs:,} (int32 buffer indices)")
+        need(-INT32_MAX <= self.seed <= INT32_MAX - self.num_seeds, "seed",
+             f"must be in [{-INT32_MAX:,}, {INT32_MAX - self.num_seeds:,}] (seed + num_seeds is an int32)")
         need(self.num_devices >= 0, "num_devices", "must be >= 0 (0 means all local devices)")
         need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",
              "must be a non-empty list of positive widths")

@@ -19,7 +19,7 @@ from kdac_jax.trainer import make_train
 
 from conftest import tiny_config
 
-TIMING_KEYS = ("training/sps", "training/updates_per_s", "training/compile_s")
+TIMING_KEYS = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
 
 
 def trees_equal(a, b) -> bool:
@@ -75,6 +75,9 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path):
     assert int(final_a.env_steps) == config_a.total_steps
     assert trees_equal(final_a, final_b)
     assert deterministic(read_metrics(dir_a)) == deterministic(read_metrics(dir_b))
+    # wall_s counts the whole run: the resumed segment goes on from the first one's last record
+    walls = [r["wall_s"] for r in read_metrics(dir_b)]
+    assert walls == sorted(walls) and walls[0] > 0
 
 
 def test_resume_from_earlier_checkpoint_drops_and_rewrites_later_logs(tmp_path):

@@ -54,6 +54,9 @@ BAD = [
     ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
     ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
     ({"act_with": "both"}, "act_with='both' is invalid: must be target or online"),
+    ({"total_steps": 3_000_000_000}, "total_steps=3000000000 is invalid: must be <= 2,147,483,443"),
+    ({"buffer_size": 2**31}, "buffer_size=2147483648 is invalid: must be <= 2,147,483,643"),
+    ({"seed": 99999999999999999999}, "seed=99999999999999999999 is invalid: must be in"),
 ]
 
 

@@ -129,6 +129,6 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
     assert int(killed.env_steps) == config.total_steps
     same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), killed, reference)
     assert all(jax.tree.leaves(same))
-    timing = ("training/sps", "training/updates_per_s", "training/compile_s")
+    timing = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
     strip = lambda rs: [{k: v for k, v in r.items() if k not in timing} for r in rs]
     assert strip(read_metrics(run_dir)) == strip(read_metrics(reference_dir))
