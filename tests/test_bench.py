@@ -21,6 +21,7 @@ def test_env_throughput_script(tmp_path):
     run("env_throughput.py", "--envs", "point_mass", "--num_envs", "4,8", "--steps", "20", "--out", str(out))
     result = json.loads(out.read_text())
     assert result["kind"] == "env_throughput" and result["device"].startswith("cpu")
+    assert result["commit"] and "env_throughput.py --envs point_mass" in result["command"]
     assert [r["num_envs"] for r in result["rows"]] == [4, 8]
     assert all(r["env_steps_per_s"] > 0 and r["compile_s"] > 0 for r in result["rows"])
 
@@ -72,3 +73,25 @@ def test_setup_time_script_compiles_serially_and_in_threads(tmp_path):
         parts = [row[f"{name}_compile_s"] for name in ("warmup", "train_chunk", "evaluate")]
         assert row["mode"] == mode and all(p > 0 for p in parts)
         assert row["compile_wall_s"] >= max(parts)
+
+
+def test_diagnosis_tools_export_a_run_and_probe_its_policy(tmp_path):
+    from conftest import cli_flags
+    root = BENCH.parent
+    flags = cli_flags(env="cartpole", total_steps=1200, episode_length=40, checkpoint_every=600)
+    proc = subprocess.run([sys.executable, str(root / "train.py"), *flags, "--output_dir",
+                           str(tmp_path), "--run_name", "run"], cwd=root, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run("export_eval_log.py", str(tmp_path / "run"), str(tmp_path / "exported"))
+    records = [json.loads(line) for line in (tmp_path / "exported" / "metrics.jsonl").open()]
+    assert [r["env_steps"] for r in records] == [1000, 1200]  # eval_every 1000, and the end
+    for r in records:
+        assert r["eval/episode_return/seed_0"] == r["eval/episode_return"] and r["wall_s"] > 0
+    assert (tmp_path / "exported" / "config.yaml").is_file()
+    probe = subprocess.run([sys.executable, str(BENCH / "fall_probe.py"), str(tmp_path / "run"),
+                            "--episodes", "4"], capture_output=True, text=True, timeout=300)
+    assert probe.returncode == 0, probe.stderr[-3000:]
+    result = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert len(result["episode_length"]) == 4 and all(1 <= n <= 40 for n in result["episode_length"])
+    assert sum(n < 40 for n in result["episode_length"]) <= result["terminated"] <= 4

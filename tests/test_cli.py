@@ -42,7 +42,7 @@ def test_tiny_run_writes_config_logs_checkpoints_and_summary(tmp_path):
     assert saved["seed"] == 3 and saved["eta"] == 0.7 and saved["num_quantiles"] == 4
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [400, 600]
-    assert all(k.split("/")[0] in ("env_steps", "training", "eval") for r in records for k in r)
+    assert all(k.split("/")[0] in ("env_steps", "wall_s", "training", "eval") for r in records for k in r)
     assert "eval/episode_return" in records[0] and "training/sps" in records[0]
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["400", "600"]
