@@ -95,3 +95,14 @@ def test_diagnosis_tools_export_a_run_and_probe_its_policy(tmp_path):
     result = json.loads(probe.stdout.strip().splitlines()[-1])
     assert len(result["episode_length"]) == 4 and all(1 <= n <= 40 for n in result["episode_length"])
     assert sum(n < 40 for n in result["episode_length"]) <= result["terminated"] <= 4
+
+
+def test_diagnose_cartpole_script_reports_every_seed():
+    proc = subprocess.run([sys.executable, str(BENCH / "diagnose_cartpole.py"), "--seeds", "2",
+                           "--set", "total_steps=3000", "actor_lr=1e-4"], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["env_steps"] == 3000 and result["set"] == {"total_steps": "3000", "actor_lr": "1e-4"}
+    assert len(result["returns"]) == 2 and all(1 <= r <= 200 for r in result["returns"])
+    assert len(result["action_saturation"]) == 2
