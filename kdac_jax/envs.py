@@ -15,13 +15,34 @@ from kdac_jax.host_envs import host_env_sizes, is_host_env, make_gym_env
 from kdac_jax.replay_buffer import Transition
 
 
-class PointMass(Env):
+class LocalEnv(Env):
+    """A brax `Env` written in plain JAX (no physics pipeline), sized by two class attributes."""
+
+    OBS_SIZE: int
+    ACTION_SIZE: int
+
+    @property
+    def observation_size(self) -> int:
+        return self.OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return self.ACTION_SIZE
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+
+class PointMass(LocalEnv):
     """A cheap 2-D task for tests and CPU demos: move a point to the origin.
 
     obs = position, action = velocity in [-1, 1]^2 (scaled by 0.1 per step), reward =
     exp(-4 |pos|^2) in (0, 1]; the episode terminates when the point leaves the box [-2, 2]^2.
     A random policy scores far below one that heads for the origin.
     """
+
+    OBS_SIZE, ACTION_SIZE = 2, 2
 
     def reset(self, rng) -> State:
         pos = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
@@ -34,20 +55,8 @@ class PointMass(Env):
         done = jnp.any(jnp.abs(pos) > 2.0).astype(jnp.float32)
         return state.replace(pipeline_state=pos, obs=pos, reward=reward, done=done)
 
-    @property
-    def observation_size(self) -> int:
-        return 2
 
-    @property
-    def action_size(self) -> int:
-        return 2
-
-    @property
-    def backend(self) -> str:
-        return "jax"
-
-
-class CartPole(Env):
+class CartPole(LocalEnv):
     """Cart-pole balancing with termination, a cheap test of what falling costs (Barto et al. 1983
     dynamics, Euler steps of 0.02 s, as in gymnasium's CartPole-v1, with a continuous force).
 
@@ -56,6 +65,7 @@ class CartPole(Env):
     random actions keep it up for about 20 steps; a policy that learnt to balance, to the time limit.
     """
 
+    OBS_SIZE, ACTION_SIZE = 4, 1
     gravity, cart_mass, pole_mass, half_length, max_force, dt = 9.8, 1.0, 0.1, 0.5, 10.0, 0.02
     max_angle, max_x = 12 * jnp.pi / 180, 2.4
 
@@ -78,18 +88,6 @@ class CartPole(Env):
         done = ((jnp.abs(obs[0]) > self.max_x) | (jnp.abs(obs[2]) > self.max_angle))
         return state.replace(pipeline_state=obs, obs=obs, reward=jnp.ones(()),
                              done=done.astype(jnp.float32))
-
-    @property
-    def observation_size(self) -> int:
-        return 4
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def backend(self) -> str:
-        return "jax"
 
 
 LOCAL_ENVS = {"point_mass": PointMass, "cartpole": CartPole}
