@@ -15,7 +15,7 @@ from kdac_jax.evaluation import episode_metrics
 from kdac_jax.host_envs import HostVectorEnv
 from kdac_jax.learner import make_learner
 from kdac_jax.replay_buffer import Transition
-from kdac_jax.trainer import Trainer, TrainingCarry, chunk_metrics, make_learning_steps
+from kdac_jax.agent import Trainer, TrainingCarry, chunk_metrics, make_learning_steps
 
 EVAL_SEED_OFFSET = 10_000  # evaluation envs draw their resets apart from the training envs'
 

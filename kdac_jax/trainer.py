@@ -5,45 +5,20 @@ training_chunk -> env_step (act with the target actor, store, then `updates_per_
 """
 
 import dataclasses
-from typing import Callable
 
 import jax
-import jax.numpy as jnp
-from flax import struct
 
-from kdac_jax import losses, replay_buffer
-from kdac_jax.envs import EnvState, VectorEnv, make_vector_env
-from kdac_jax.host_envs import is_host_env
+from kdac_jax.agent import (LearningSteps, Trainer, TrainingCarry, abstract_like, chunk_metrics,
+                            initial_key, make_learning_steps)
+from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_evaluator
-from kdac_jax.learner import Learner, TrainState, make_learner
-from kdac_jax.sharding import (carry_shardings, make_mesh, replicated, resolve_num_devices,
-                               split_along_devices)
+from kdac_jax.host_envs import is_host_env
+from kdac_jax.learner import make_learner
+from kdac_jax.sharding import carry_shardings, make_mesh, replicated, resolve_num_devices
 
+__all__ = ["LearningSteps", "Trainer", "TrainingCarry", "abstract_like", "chunk_metrics",
+           "initial_key", "make_learning_steps", "make_train"]
 
-@struct.dataclass
-class TrainingCarry:
-    """Everything a run needs to continue exactly: learner, buffer, envs, rng key, counters."""
-
-    train_state: TrainState
-    buffer: replay_buffer.ReplayBuffer
-    env_state: EnvState
-    key: jax.Array
-    env_steps: jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class Trainer:
-    """Pure jitted functions of one run shape (see `make_train`)."""
-
-    init: Callable
-    warmup: Callable
-    train_chunk: Callable
-    compile_chunk: Callable
-    evaluate: Callable
-    compile_evaluate: Callable
-    learner: Learner
-    venv: VectorEnv
-    trace_counts: dict
 
 
 def make_train(config) -> Trainer:
@@ -133,121 +108,3 @@ def make_train(config) -> Trainer:
                    learner=learner, venv=venv, trace_counts=trace_counts)
 
 
-@dataclasses.dataclass(frozen=True)
-class LearningSteps:
-    """The env-independent pieces of a training step, shared by the MJX and the host trainers.
-
-    - `init(key, learner_key, env_state) -> carry`: fresh networks (from `learner_key`) and an
-      empty buffer; `key` becomes the carry's key;
-    - `random_action(carry) -> (key, action)`: uniform in [-1, 1] (warmup);
-    - `act(carry, obs) -> (key, action, update_key)`: the target actor pi(s; phi-) (Algorithm 1
-      acts with the target actor) or, with `act_with=online`, pi(s; phi), plus `explore_noise`;
-    (both return the carry's next key rather than the carry: on the host path a jitted function
-    that returned the undonated carry would copy the whole replay buffer every env step);
-    - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
-    - `learn(carry, update_key) -> (carry, metrics)`: `updates_per_env_step` gradient steps on
-      batches from the buffer, at the K of eq. 23 for the carry's step count.
-    """
-
-    init: Callable
-    random_action: Callable
-    act: Callable
-    store: Callable
-    learn: Callable
-    clipped_at: Callable
-
-
-def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
-    action_size = learner.action_size
-
-    def clipped_at(env_steps):
-        return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
-                                            config.k_start, config.k_end, config.k_decay)
-
-    def init(key, learner_key, env_state) -> TrainingCarry:
-        return TrainingCarry(
-            train_state=learner.init(learner_key),
-            buffer=replay_buffer.init_buffer(config.buffer_size, learner.obs_size, action_size),
-            env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32))
-
-    def random_action(carry: TrainingCarry):
-        key, action_key = jax.random.split(carry.key)
-        action = jax.random.uniform(action_key, (config.num_envs, action_size),
-                                    minval=-1.0, maxval=1.0)
-        return key, action
-
-    def act(carry: TrainingCarry, obs):
-        key, act_key, update_key = jax.random.split(carry.key, 3)
-        ts = carry.train_state
-        params = ts.target_actor_params if config.act_with == "target" else ts.actor_params
-        action = learner.policy(params, obs)
-        if config.explore_noise > 0:
-            noise = config.explore_noise * jax.random.normal(act_key, action.shape)
-            action = jnp.clip(action + noise, -1.0, 1.0)
-        return key, action, update_key
-
-    def store(carry: TrainingCarry, transition) -> TrainingCarry:
-        return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
-                             env_steps=carry.env_steps + config.num_envs)
-
-    def sgd_step(train_state, batch, key, num_clipped):
-        if mesh is not None:  # each device computes the loss of its part of the batch
-            batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
-        return learner.update(train_state, batch, key, num_clipped)
-
-    def learn(carry: TrainingCarry, update_key):
-        num_clipped = clipped_at(carry.env_steps)
-        sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(
-            jax.random.split(update_key, config.updates_per_env_step)), 1, 0)
-        # All of this env step's batches are drawn up front (the buffer does not change between
-        # its gradient steps), so the update loop never holds the buffer: one gather, no copies.
-        with jax.named_scope("replay_sample"):
-            batches = jax.vmap(lambda k: replay_buffer.sample(carry.buffer, k, config.batch_size))(
-                sample_keys)
-        train_state, metrics = jax.lax.scan(
-            lambda ts, xs: sgd_step(ts, *xs, num_clipped), carry.train_state, (batches, update_keys))
-        metrics = jax.tree.map(jnp.mean, metrics)
-        metrics["num_clipped"] = num_clipped
-        return carry.replace(train_state=train_state), metrics
-
-    return LearningSteps(init=init, random_action=random_action, act=act, store=store,
-                         learn=learn, clipped_at=clipped_at)
-
-
-def chunk_metrics(carry: TrainingCarry, per_step: dict) -> dict:
-    """A chunk's logged metrics from its per-env-step ones (leading axis = env step): means, the
-    last K, the episodes that ended and their mean return, finiteness flags, the step count."""
-    per_step = dict(per_step)
-    episodes = jnp.sum(per_step.pop("episode_count"))
-    return_sum = jnp.sum(per_step.pop("episode_return_sum"))
-    metrics = {f"training/{name}": jnp.mean(value) for name, value in per_step.items()}
-    metrics["training/num_clipped"] = per_step["num_clipped"][-1]
-    metrics["training/episodes"] = episodes
-    metrics["training/episode_return"] = jnp.where(
-        episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
-    ts = carry.train_state
-    metrics["training/finite_critic"] = _all_finite(
-        (per_step["critic_loss"], ts.critic_params, ts.target_critic_params))
-    metrics["training/finite_actor"] = _all_finite(
-        (per_step["actor_loss"], ts.actor_params, ts.target_actor_params))
-    metrics["env_steps"] = carry.env_steps
-    return metrics
-
-
-def abstract_like(tree):
-    """Shapes, dtypes and shardings of `tree`'s arrays, for the `compile_*` functions of a Trainer."""
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
-
-
-def initial_key(config) -> jax.Array:
-    """The key `Trainer.init` takes: PRNGKey(seed), or with S seeds the stack of PRNGKey(seed + i),
-    so that seed i of a multi-seed run is the single-seed run with seed + i."""
-    if config.num_seeds == 1:
-        return jax.random.PRNGKey(config.seed)
-    return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.num_seeds)])
-
-
-def _all_finite(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
-              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
-    return jnp.all(jnp.stack(leaves))
