@@ -36,8 +36,8 @@ mc_samples: 10
 num_devices: 0
 num_envs: 16
 num_quantiles: 25
-num_seeds: 1
-output_dir: /tmp/diag
+num_seeds: 3
+output_dir: /tmp/diag3
 run_name: kdac
 seed: 0
 target_dtype: float32
