@@ -42,7 +42,6 @@ class Trainer:
     trace_counts: dict
 
 
-
 @dataclasses.dataclass(frozen=True)
 class LearningSteps:
     """The env-independent pieces of a training step, shared by the MJX and the host trainers.

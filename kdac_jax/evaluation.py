@@ -78,6 +78,13 @@ def make_evaluator(venv: VectorEnv, policy, q_clip, discount: float):
     return evaluate
 
 
+def masked_mean(values, mask):
+    """Mean of `values` where `mask` > 0 (NaN where nothing is), blind to what lies outside."""
+    count = jnp.sum(mask)
+    total = jnp.sum(jnp.where(mask > 0, values, 0.0))
+    return jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan)
+
+
 def episode_metrics(rewards, alive, terminated, q, discount) -> dict:
     """The evaluation metrics of E episodes rolled out for T = episode_length steps.
 
@@ -89,22 +96,16 @@ def episode_metrics(rewards, alive, terminated, q, discount) -> dict:
     episode_returns = jnp.sum(jnp.where(alive > 0, rewards, 0.0), axis=0)
     true_returns = discounted_returns(rewards, alive, discount)
     mask = untruncated_mask(alive, terminated, discount)
-    count = jnp.sum(mask)
-    mean_over = lambda x: jnp.where(
-        count > 0, jnp.sum(jnp.where(mask > 0, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
     # the states of terminated episodes at most FALL_WINDOW steps before the terminal one
     length = jnp.sum(alive, axis=0)
     steps = jnp.arange(alive.shape[0])[:, None]
     before_fall = alive * terminated[None, :] * (steps >= length[None, :] - FALL_WINDOW)
-    fall_count = jnp.sum(before_fall)
-    fall_bias = jnp.where(fall_count > 0, jnp.sum(jnp.where(
-        before_fall > 0, q - true_returns, 0.0)) / jnp.maximum(fall_count, 1), jnp.nan)
     return {"eval/episode_return": jnp.mean(episode_returns),
             "eval/episode_return_std": jnp.std(episode_returns),
-            "eval/episode_length": jnp.mean(jnp.sum(alive, axis=0)),
-            "eval/q_estimate": mean_over(q),
-            "eval/true_return": mean_over(true_returns),
-            "eval/q_bias": mean_over(q - true_returns),
-            "eval/q_bias_states": count,
-            "eval/q_bias_before_fall": fall_bias,
+            "eval/episode_length": jnp.mean(length),
+            "eval/q_estimate": masked_mean(q, mask),
+            "eval/true_return": masked_mean(true_returns, mask),
+            "eval/q_bias": masked_mean(q - true_returns, mask),
+            "eval/q_bias_states": jnp.sum(mask),
+            "eval/q_bias_before_fall": masked_mean(q - true_returns, before_fall),
             "eval/terminated_episodes": jnp.sum(terminated)}

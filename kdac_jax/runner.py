@@ -72,10 +72,12 @@ def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     return requested
 
 
-def _keep_metrics_up_to(run_dir, env_steps: int) -> None:
-    """Drops log records past the resumed checkpoint: the resumed run writes them again, identically."""
+def _keep_metrics_up_to(run_dir, env_steps: int) -> list[dict]:
+    """Drops log records past the resumed checkpoint (the resumed run writes them again,
+    identically) and returns the kept ones."""
     kept = [r for r in read_metrics(run_dir) if r["env_steps"] <= env_steps]
     write_atomic(pathlib.Path(run_dir) / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+    return kept
 
 
 def _crossed(before: int, after: int, every: int) -> bool:
@@ -127,9 +129,9 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
         if resume:  # nothing in run_dir changes unless the restore succeeds
             carry = checkpoint.restore(run_dir, carry, config)
             write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
-            _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
+            earlier = _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
         else:
-            carry = trainer.warmup(carry)
+            carry, earlier = trainer.warmup(carry), []
         train_chunk, evaluate = chunk_compiled.result(), evaluate_compiled.result()
     compile_s = time.time() - t0  # warmup (or restore) included
     checkpointer = checkpoint.Checkpointer(run_dir, config)
@@ -143,7 +145,6 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
                dynamic_ncols=True, desc=run_dir.name)
     saved_at = env_steps if resume else None  # env step of the newest checkpoint on disk
     # wall_s of a record counts the whole run: earlier segments (before a resume) included
-    earlier = read_metrics(run_dir) if resume else []
     wall_offset = (earlier[-1].get("wall_s") or 0.0) if earlier else 0.0
     last_eval, chunks, record = None, 0, {}
     interrupt = _StopOnSigint()

@@ -20,7 +20,6 @@ __all__ = ["LearningSteps", "Trainer", "TrainingCarry", "abstract_like", "chunk_
            "initial_key", "make_learning_steps", "make_train"]
 
 
-
 def make_train(config) -> Trainer:
     """Builds the jitted functions of a run.
 
