@@ -4,12 +4,14 @@ Orbax writes each step into a temporary directory and renames it only once compl
 mid-save leaves nothing that `latest_step` would pick up; the previous checkpoint stays valid.
 """
 
+import contextlib
 import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from absl import logging as absl_logging
 
 from kdac_jax import config as config_lib
 
@@ -116,6 +118,36 @@ def restore(run_dir, template_carry, config, step: int | None = None):
     finally:
         manager.close()
     return _fill_from_template(restored, template_carry)
+
+
+def restore_newest(run_dir, template_carry, config):
+    """Restores the newest checkpoint that restores; returns (carry, step, skipped), where
+    `skipped` lists (step, reason) of the newer ones that could not be restored. CheckpointError
+    when none can."""
+    _require_step(run_dir, None)
+    manager = _manager(run_dir, read_only=True)
+    try:
+        steps = sorted(manager.all_steps(), reverse=True)
+    finally:
+        manager.close()
+    skipped = []
+    for step in steps:
+        try:
+            with _quiet_absl():  # Orbax logs each failure as ERROR lines; the reason is kept here
+                return restore(run_dir, template_carry, config, step), step, skipped
+        except CheckpointError as err:
+            skipped.append((step, str(err)))
+    raise CheckpointError("no checkpoint can be restored: " + "; ".join(reason for _, reason in skipped))
+
+
+@contextlib.contextmanager
+def _quiet_absl():
+    level = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.FATAL)
+    try:
+        yield
+    finally:
+        absl_logging.set_verbosity(level)
 
 
 def _require_step(run_dir, step):

@@ -40,6 +40,7 @@ def parse_overrides(args) -> dict:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import jax
     from absl import logging as absl_logging
 
     from kdac_jax import checkpoint, envs, runner, sharding  # heavy: after --help and flag errors
@@ -48,12 +49,14 @@ def main(argv=None) -> int:
 
     try:
         overrides = parse_overrides(args)
-        if args.resume:
-            if args.config:
-                raise config_lib.ConfigError("--config cannot be combined with --resume")
-            config = runner.resume_config(args.resume, overrides)
-            sharding.resolve_num_devices(config)
+        if args.resume is not None:
+            config = _resume_config(args, overrides)
             run_dir = args.resume
+            done_at = runner.finished_at(run_dir, config)
+            if done_at is not None:  # nothing to do: say so and change nothing
+                print(f"{run_dir}: finished at {done_at:,} of {config.end_env_steps:,} env steps; "
+                      "nothing to do (pass a larger --total_steps to extend it)", file=sys.stderr)
+                return 0
         else:
             config = config_lib.make_config(overrides, args.config)
             envs.check_env_name(config.env)
@@ -65,15 +68,49 @@ def main(argv=None) -> int:
 
     print(f"run dir: {run_dir}", file=sys.stderr)
     try:
-        summary = runner.train(config, run_dir, resume=bool(args.resume),
+        summary = runner.train(config, run_dir, resume=args.resume is not None,
                                progress=not args.no_progress)
-    except checkpoint.CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    except (checkpoint.CheckpointError, runner.RunDirError) as err:
+        return _bad_start(f"error: {err}", run_dir, args)
+    except jax.errors.JaxRuntimeError as err:
+        if "RESOURCE_EXHAUSTED" not in str(err):
+            raise
+        return _bad_start(f"error: out of memory for this run (num_envs={config.num_envs}, "
+                          f"num_seeds={config.num_seeds}, buffer_size={config.buffer_size:,}, "
+                          f"batch_size={config.batch_size}): {str(err).splitlines()[0]}",
+                          run_dir, args)
     except runner.NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_DIVERGED
+    except runner.Stopped as stopped:
+        return 128 + stopped.signum
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
     print(runner.final_line(summary))
     return 0
+
+
+def _bad_start(message: str, run_dir, args) -> int:
+    """Reports a run that could not go on; a fresh run dir that nothing was trained in is removed."""
+    from kdac_jax import run_dir as run_dir_lib
+
+    print(message, file=sys.stderr)
+    if args.resume is None:
+        run_dir_lib.remove_if_never_ran(run_dir)
+    return EXIT_BAD_INPUT
+
+
+def _resume_config(args, overrides: dict):
+    from kdac_jax import runner, sharding  # heavy, as in main
+
+    if not args.resume:
+        raise config_lib.ConfigError("--resume needs a run directory (got an empty one)")
+    if args.config:
+        raise config_lib.ConfigError("--config cannot be combined with --resume")
+    moved = [f"--{name}" for name in ("output_dir", "run_name") if name in overrides]
+    if moved:
+        raise config_lib.ConfigError(f"{' and '.join(moved)} cannot be combined with --resume: "
+                                     "a resumed run stays in its run directory")
+    config = runner.resume_config(args.resume, overrides)
+    sharding.resolve_num_devices(config)
+    return config

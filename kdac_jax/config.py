@@ -154,6 +154,24 @@ class KDACConfig:
         """Vectorised environment steps of uniform random warmup."""
         return -(-self.warmup_steps // self.num_envs)
 
+    @property
+    def learning_env_steps(self) -> int:
+        """Vectorised environment steps after the warmup: `total_steps` is rounded up to whole
+        vectorised steps (of `num_envs` env steps each), never to whole chunks."""
+        return -(-(self.total_steps - self.warmup_env_steps * self.num_envs) // self.num_envs)
+
+    @property
+    def end_env_steps(self) -> int:
+        """Environment steps the run takes in all, warmup included."""
+        return (self.warmup_env_steps + self.learning_env_steps) * self.num_envs
+
+    def chunk_lengths(self, env_steps: int) -> list[int]:
+        """Vectorised steps of each chunk still to run from `env_steps` on: whole chunks, then one
+        shorter chunk where the run's end is not a whole number of chunks past the warmup."""
+        left = max(0, (self.end_env_steps - env_steps) // self.num_envs)
+        whole, tail = divmod(left, self.chunk_env_steps)
+        return [self.chunk_env_steps] * whole + ([tail] if tail else [])
+
     def validate(self) -> "KDACConfig":
         """Raises ConfigError naming the first bad field and its allowed range; returns self."""
         _check_types(self)
@@ -202,8 +220,9 @@ class KDACConfig:
         need(self.warmup_env_steps * self.num_envs >= self.batch_size, "warmup_steps",
              f"must be >= batch_size={self.batch_size} so the first batch can be sampled")
         need(self.buffer_size >= self.num_envs, "buffer_size", f"must be >= num_envs={self.num_envs}")
-        need(self.warmup_steps < self.total_steps, "warmup_steps",
-             f"must be < total_steps={self.total_steps}")
+        need(self.warmup_env_steps * self.num_envs < self.total_steps, "warmup_steps",
+             f"must be < total_steps={self.total_steps} once rounded up to whole vectorised steps "
+             f"({self.warmup_env_steps * self.num_envs} with num_envs={self.num_envs})")
         need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
              "must be one of mjx, generalized, positional, spring")
         if self.env.startswith("gym:"):  # host envs: one agent on the default device
@@ -287,18 +306,28 @@ def preset_path(env: str) -> pathlib.Path:
     return CONFIG_DIR / f"{env}.yaml"
 
 
-def load_yaml(path) -> dict:
-    """Reads a YAML mapping of config fields; unknown keys are errors, not ignored."""
+def load_yaml(path, allow_empty: bool = True) -> dict:
+    """Reads a YAML mapping of config fields; unknown keys are errors, not ignored. An empty file
+    is no fields (`allow_empty`) or an error (a run directory's config.yaml must say what ran)."""
     path = pathlib.Path(path)
     try:
-        raw = _yaml_load(path.read_text()) or {}
+        raw = _yaml_load(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {str(path)!r} is a directory, not a YAML file") from None
+    except OSError as err:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"config file {str(path)!r} is not UTF-8 text (byte {err.start})") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"config file {str(path)!r} is not valid YAML: {err}") from None
+    if raw is None and allow_empty:
+        raw = {}
     if not isinstance(raw, dict):
-        raise ConfigError(f"config file {str(path)!r} must hold a mapping of field: value")
-    unknown = sorted(set(raw) - set(field_names()))
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping of field: value"
+                          f"{' (it is empty)' if raw is None else ''}")
+    unknown = sorted((k for k in raw if k not in field_names()), key=str)
     if unknown:
         raise ConfigError(f"config file {str(path)!r} has unknown keys {unknown}; "
                           f"known fields: {', '.join(field_names())}")

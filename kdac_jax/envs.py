@@ -4,11 +4,18 @@ Brax's own AutoResetWrapper replaces a finished episode's observation with a cac
 here the transition keeps the true s' and finished environments get a fresh random reset.
 """
 
+import contextlib
+import io
+
 import jax
 import jax.numpy as jnp
-from brax import envs as brax_envs
-from brax.envs.base import Env, State
 from flax import struct
+
+# mujoco.mjx prints "Failed to import warp" twice at import when its optional Warp backend (which
+# this package does not use) is not installed; that line is noise at every start, so it is dropped.
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax import envs as brax_envs
+    from brax.envs.base import Env, State
 
 from kdac_jax.config import ConfigError
 from kdac_jax.host_envs import host_env_sizes, is_host_env, make_gym_env

@@ -61,9 +61,9 @@ def make_host_train(config) -> Trainer:
             carry = store(carry, transition)
         return carry
 
-    def run_chunk(carry: TrainingCarry, act_fn, learn_fn):
+    def run_chunk(carry: TrainingCarry, act_fn, learn_fn, length: int):
         per_step, returns, episodes = [], 0.0, 0
-        for _ in range(config.chunk_env_steps):
+        for _ in range(length):
             key, action, update_key = act_fn(carry, venv.obs)
             carry = carry.replace(key=key)
             transition, done, _, ended = venv.step(np.asarray(action))
@@ -76,10 +76,11 @@ def make_host_train(config) -> Trainer:
         return carry, summarize(carry, stacked)
 
     def train_chunk(carry: TrainingCarry):
-        return run_chunk(carry, act, learn)
+        return run_chunk(carry, act, learn, config.chunk_env_steps)
 
-    def compile_chunk(carry: TrainingCarry):
-        """Compiles `act` and `learn` ahead of time for this run's shapes; returns the chunk."""
+    def compile_chunk(carry: TrainingCarry, num_env_steps: int = config.chunk_env_steps):
+        """Compiles `act` and `learn` ahead of time for this run's shapes; returns the chunk of
+        `num_env_steps` host steps."""
         rows = lambda *shape: jax.ShapeDtypeStruct((config.num_envs, *shape), jnp.float32)
         obs_size, action_size = venv.obs_size, venv.action_size
         transition = Transition(obs=rows(obs_size), action=rows(action_size), reward=rows(),
@@ -87,7 +88,7 @@ def make_host_train(config) -> Trainer:
         act_compiled = act.lower(carry, transition.obs).compile()
         update_key = jax.eval_shape(steps.act, carry, transition.obs)[2]
         learn_compiled = learn.lower(carry, update_key).compile()
-        return lambda c: run_chunk(c, act_compiled, learn_compiled)
+        return lambda c: run_chunk(c, act_compiled, learn_compiled, num_env_steps)
 
     def evaluate(carry: TrainingCarry, key):
         """`eval_episodes` deterministic episodes in parallel, scored as the MJX evaluator does."""

@@ -47,15 +47,30 @@ class MetricsLog:
             self._tb.close()
 
 
-def read_metrics(run_dir) -> list[dict]:
-    """All complete records of a run's metrics.jsonl, in order."""
+def read_metrics(run_dir, on_bad_line=None) -> list[dict]:
+    """The records of a run's metrics.jsonl, in order: JSON objects with an integer `env_steps`.
+
+    Any other line is skipped; `on_bad_line(line_number, reason)` (1-based) is called for each one
+    except an incomplete last line, which is what a crash mid-write leaves.
+    """
     records = []
     path = pathlib.Path(run_dir) / "metrics.jsonl"
     if not path.exists():
         return records
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    complete = len(lines) - 1  # the part after the last newline is an unfinished line
+    for number, raw in enumerate(lines, 1):
+        if not raw.strip():
             continue
+        try:
+            record = json.loads(raw.decode("utf-8"))
+            ok = isinstance(record, dict) and isinstance(record.get("env_steps"), int)
+            reason = "not a JSON object with an integer env_steps"
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            ok, reason = False, f"not a JSON line ({type(err).__name__})"
+        if ok:
+            records.append(record)
+        elif on_bad_line is not None and number <= complete:
+            on_bad_line(number, reason)
     return records

@@ -7,16 +7,29 @@ A group is a label and a list of run directories; a multi-seed run counts once p
 
 import argparse
 import pathlib
+import sys
+
+import yaml
 
 import numpy as np
 
 from kdac_jax.metrics_log import read_metrics
 
 
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def run_records(run_dir) -> list[dict]:
+    """The run's usable log records; each line that cannot be used is named in a warning."""
+    path = pathlib.Path(run_dir) / "metrics.jsonl"
+    return read_metrics(run_dir, on_bad_line=lambda n, why: _warn(f"{path} line {n} is {why}; skipped"))
+
+
 def seed_curves(run_dir, key: str) -> tuple[np.ndarray, np.ndarray]:
     """(env steps [T], values [S, T]) of `key` at the records that have it, one row per seed."""
-    records = [r for r in read_metrics(run_dir) if r.get(key) is not None]
-    steps = np.array([r["env_steps"] for r in records])
+    records = [r for r in run_records(run_dir) if r.get(key) is not None]
+    steps = np.array([r["env_steps"] for r in records], dtype=np.int64)
     seeds = sorted({k for r in records for k in r if k.startswith(f"{key}/seed_")},
                    key=lambda k: int(k.rsplit("_", 1)[1]))
     columns = seeds or [key]
@@ -25,11 +38,30 @@ def seed_curves(run_dir, key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def group_curves(run_dirs, key: str) -> tuple[np.ndarray, np.ndarray]:
-    """Curves of all seeds of all runs, on the env steps every run logged: (steps [T], values [S, T])."""
-    curves = [seed_curves(d, key) for d in run_dirs]
+    """Curves of all seeds of all runs, on the env steps every run logged: (steps [T], values [S, T]).
+
+    Runs with no value of `key` are left out (with a warning); runs of unequal length are cut to
+    their common steps (`common_end_note` says so)."""
+    curves = []
+    for run_dir in run_dirs:
+        steps, values = seed_curves(run_dir, key)
+        if steps.size:
+            curves.append((steps, values))
+        else:
+            _warn(f"{run_dir}: no record has {key}; left out of its plot")
+    if not curves:
+        return np.zeros(0, np.int64), np.zeros((0, 0))
     common = sorted(set.intersection(*(set(steps.tolist()) for steps, _ in curves)))
     rows = [values[:, np.searchsorted(steps, common)] for steps, values in curves]
-    return np.array(common), np.concatenate(rows, axis=0)
+    return np.array(common, dtype=np.int64), np.concatenate(rows, axis=0)
+
+
+def common_end_note(run_dirs, key: str) -> str:
+    """'' when the runs' curves of `key` end together, else where the plot cuts them."""
+    ends = [int(steps[-1]) for steps, _ in (seed_curves(d, key) for d in run_dirs) if steps.size]
+    if len(set(ends)) <= 1:
+        return ""
+    return f"; runs cut to their common end, {min(ends):,} of {max(ends):,} steps"
 
 
 def steps_to_threshold(steps: np.ndarray, values: np.ndarray, threshold: float) -> np.ndarray:
@@ -59,51 +91,86 @@ def _save(fig, path) -> pathlib.Path:
     return path
 
 
-def _band_plot(groups: dict, key: str, ylabel: str, title: str, path) -> pathlib.Path:
+def env_names(groups: dict) -> str:
+    """The env(s) the groups' runs trained on, from their config.yaml ('' where none says)."""
+    names = set()
+    for run_dirs in groups.values():
+        for run_dir in run_dirs:
+            try:
+                names.add(str(yaml.safe_load((pathlib.Path(run_dir) / "config.yaml").read_text())["env"]))
+            except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+                continue
+    return ", ".join(sorted(names))
+
+
+def _titled(groups: dict, what: str) -> str:
+    env = env_names(groups)
+    return f"{env}: {what}" if env else what
+
+
+def _band_plot(groups: dict, key: str, ylabel: str, title: str, path, zero_line=False,
+               empty_reason: str = "") -> pathlib.Path:
     fig, ax = _figure()
+    empty = []
     for label, run_dirs in groups.items():
         steps, values = group_curves(run_dirs, key)
-        if steps.size == 0:  # this group does not log `key` (Brax SAC has no Q bias)
+        if steps.size == 0 or not np.isfinite(values).any():
+            empty.append(label)
             continue
         mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
-        ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
+        ax.plot(steps, mean, marker="o", markersize=3,
+                label=f"{label} (n={values.shape[0]}{common_end_note(run_dirs, key)})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    if empty:
+        note = f"no {key} for {', '.join(empty)}" + (f": {empty_reason}" if empty_reason else "")
+        _warn(note)
+        ax.text(0.5, 0.02, note, transform=ax.transAxes, ha="center", va="bottom", fontsize=7, wrap=True)
+    if zero_line:
+        ax.axhline(0.0, color="black", linewidth=0.8)
     ax.set_xlabel("environment steps")
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend()
+    ax.set_title(_titled(groups, title), fontsize=10)
+    if len(empty) < len(groups):
+        ax.legend(fontsize=8)
     return _save(fig, path)
 
 
 def plot_learning_curves(groups: dict, path, key: str = "eval/episode_return") -> pathlib.Path:
     """Mean return with a shaded +-1 std band across seeds, one line per group."""
-    return _band_plot(groups, key, "average return", "learning curves (mean +- std over seeds)", path)
+    return _band_plot(groups, key, "deterministic evaluation return",
+                      "evaluation return, mean and std (band) over seeds", path)
 
 
 def plot_q_bias(groups: dict, path) -> pathlib.Path:
     """Q_clip estimate minus the true discounted return (eval/q_bias), mean +- std over seeds."""
-    return _band_plot(groups, "eval/q_bias", "Q estimate - true return",
-                      "overestimation bias (mean +- std over seeds)", path)
+    return _band_plot(groups, "eval/q_bias", "Q estimate - true discounted return",
+                      "overestimation bias, mean and std (band) over seeds", path, zero_line=True,
+                      empty_reason="no evaluated state was both far enough from the time limit to "
+                                   "measure its discounted return and in an episode that ended "
+                                   "(eval/q_bias_states = 0), or the runs log no Q bias")
 
 
 def plot_steps_to_threshold(groups: dict, threshold: float, path,
                             key: str = "eval/episode_return") -> pathlib.Path:
-    """Bars of the mean env steps to first reach `threshold` (seeds that never do are counted apart)."""
+    """Bars of the mean env steps to first reach `threshold` over the seeds that reach it, with
+    their std as error bars; seeds that never do are counted apart."""
     labels, means, stds, never = [], [], [], []
     for label, run_dirs in groups.items():
         steps, values = group_curves(run_dirs, key)
-        hits = steps_to_threshold(steps, values, threshold)
+        hits = steps_to_threshold(steps, values, threshold) if steps.size else np.zeros(0)
+        reached = hits[np.isfinite(hits)]
         labels.append(label)
-        means.append(np.nanmean(hits) if np.isfinite(hits).any() else 0.0)
-        stds.append(np.nanstd(hits) if np.isfinite(hits).any() else 0.0)
-        never.append(int(np.isnan(hits).sum()))
+        means.append(reached.mean() if reached.size else 0.0)
+        stds.append(reached.std() if reached.size else 0.0)
+        never.append(int(hits.size - reached.size))
     fig, ax = _figure()
     ax.bar(labels, means, yerr=stds, capsize=4)
     for i, count in enumerate(never):
         if count:
             ax.annotate(f"{count} never", (i, means[i]), ha="center", va="bottom")
     ax.set_ylabel(f"env steps to return >= {threshold:g}")
-    ax.set_title("sample efficiency")
+    ax.set_title(_titled(groups, "steps to threshold: mean and std over the seeds that reach it"),
+                 fontsize=10)
     return _save(fig, path)
 
 

@@ -22,54 +22,24 @@ from tqdm import tqdm
 from kdac_jax import checkpoint
 from kdac_jax import config as config_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
+from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_config,
+                              summarize, write_atomic, write_summary)
 from kdac_jax.trainer import abstract_like, initial_key, make_train
+
+__all__ = ["NonFiniteError", "RunDirError", "Stopped", "finished_at", "final_line", "new_run_dir",
+           "resume_config", "train"]
 
 
 class NonFiniteError(RuntimeError):
     """A loss or parameter became NaN/Inf; the run stopped without saving the bad state."""
 
 
-class RunDirError(RuntimeError):
-    """The output directory cannot hold this run."""
+class Stopped(KeyboardInterrupt):
+    """The run stopped on SIGINT (Ctrl-C) or SIGTERM after saving a checkpoint; `signum` says which."""
 
-
-def write_atomic(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def new_run_dir(config) -> pathlib.Path:
-    """Creates this run's directory with its resolved config; refuses one that holds anything."""
-    env = config.env.replace(":", "-")  # gym:Ant-v5 -> gym-Ant-v5
-    name = config.run_name or f"{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run_dir = pathlib.Path(config.output_dir) / name
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
-                          "resume it with --resume, or pick another --run_name / --output_dir")
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
-    except OSError as err:
-        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
-    return run_dir
-
-
-def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
-    """The saved run's config with `overrides`; refuses changes to what the saved state means."""
-    run_dir = pathlib.Path(run_dir)
-    if not (run_dir / "config.yaml").is_file():
-        raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
-    if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
-        saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml"))
-    else:
-        saved = checkpoint.load_config(run_dir)
-    requested = config_lib.from_dict({**config_lib.to_dict(saved), **overrides})
-    checkpoint.check_compatible(saved, requested)
-    return requested
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 def _keep_metrics_up_to(run_dir, env_steps: int) -> list[dict]:
@@ -107,122 +77,193 @@ def _over_seeds(metrics: dict, num_seeds: int) -> dict:
 def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None):
     """Runs (or resumes) training in `run_dir`; returns the final summary dict.
 
+    The process owns `run_dir` while it trains (`kdac_jax.run_dir.claim`). `progress` shows a
+    progress bar when stderr is a terminal; otherwise (or with `progress=False`) one line per chunk.
     `max_chunks` stops after that many chunks of this call (used to test interrupted runs).
-    Raises NonFiniteError when training diverges; the last good checkpoint stays on disk.
+    Raises NonFiniteError when training diverges (the last good checkpoint stays on disk), and
+    `Stopped` after SIGINT or SIGTERM (a checkpoint of where it got to is saved first).
     """
     run_dir = pathlib.Path(run_dir)
+    claim(run_dir)
+    stop = _StopRequests()
+    try:
+        return _train(config, run_dir, resume, progress, max_chunks, stop)
+    finally:
+        stop.restore()
+        release(run_dir)
+
+
+def _train(config, run_dir, resume, progress, max_chunks, stop):
     if config.compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
-    trainer = make_train(config)
     start = time.time()
+    if config.end_env_steps != config.total_steps:
+        _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
+             f"(whole vectorised steps of num_envs={config.num_envs})")
+    _say(f"compiling the training chunk and the evaluation"
+         f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
+    trainer = make_train(config)
     carry = trainer.init(initial_key(config))
     if resume and checkpoint.latest_step(run_dir) is None:
         resume = False  # no checkpoint yet: the run restarts from scratch
         _keep_metrics_up_to(run_dir, 0)
-    # The chunk and the evaluation compile in threads (XLA releases the GIL) while the warmup
-    # compiles and runs here: 33 s instead of 45 s for the three on the GPU (docs/BENCHMARKS.md).
+    # The chunks and the evaluation compile in threads (XLA releases the GIL) while the warmup
+    # compiles and runs: 33 s instead of 45 s for the three on the GPU (docs/BENCHMARKS.md).
     shapes = abstract_like(carry)
-    t0 = time.time()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        chunk_compiled = pool.submit(trainer.compile_chunk, shapes)
-        evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, _eval_key(config, 0))
+    earlier = []
+    with concurrent.futures.ThreadPoolExecutor(max_workers=3) as pool:
         if resume:  # nothing in run_dir changes unless the restore succeeds
-            carry = checkpoint.restore(run_dir, carry, config)
+            carry, step, skipped = checkpoint.restore_newest(run_dir, carry, config)
+            for bad, reason in skipped:  # kept, out of the way of the steps this run saves again
+                moved = run_dir / "unrestorable_checkpoints" / str(bad)
+                moved.parent.mkdir(exist_ok=True)
+                os.replace(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
+                _say(f"warning: {reason}; moved it to {moved}, resuming from checkpoint {step}")
             write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
             earlier = _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
-        else:
-            carry, earlier = trainer.warmup(carry), []
-        train_chunk, evaluate = chunk_compiled.result(), evaluate_compiled.result()
-    compile_s = time.time() - t0  # warmup (or restore) included
+        lengths = config.chunk_lengths(int(np.max(carry.env_steps)) if resume else
+                                       config.warmup_env_steps * config.num_envs)
+        compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in sorted(set(lengths))}
+        evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, _eval_key(config, 0))
+        warmed = None if resume else pool.submit(trainer.warmup, carry)
+        for future in (*compiling.values(), evaluate_compiled, warmed):
+            if future is not None:  # waiting here, not in a C call, lets a signal stop the run
+                while not future.done():
+                    concurrent.futures.wait([future], timeout=0.2)
+        chunks = {n: future.result() for n, future in compiling.items()}
+        evaluate = evaluate_compiled.result()
+        carry = carry if warmed is None else warmed.result()
+    compile_s = time.time() - start  # warmup (or restore) included
+    _say(f"compiled in {compile_s:.1f} s")
+    stop.training = True
     checkpointer = checkpoint.Checkpointer(run_dir, config)
     log = MetricsLog(run_dir)
 
-    chunk_steps = config.chunk_env_steps * config.num_envs
-    warmup_total = config.warmup_env_steps * config.num_envs
-    end_steps = warmup_total + -(-(config.total_steps - warmup_total) // chunk_steps) * chunk_steps
+    end_steps = config.end_env_steps
     env_steps = int(np.max(carry.env_steps))
-    bar = tqdm(total=end_steps, initial=env_steps, unit="step", disable=not progress,
-               dynamic_ncols=True, desc=run_dir.name)
+    start_steps, loop_start = env_steps, time.time()
+    bar = tqdm(total=end_steps, initial=env_steps, unit="step", dynamic_ncols=True,
+               desc=run_dir.name, disable=not (progress and sys.stderr.isatty()))
     saved_at = env_steps if resume else None  # env step of the newest checkpoint on disk
-    # wall_s of a record counts the whole run: earlier segments (before a resume) included
+    # wall_s and compile_s of a record count the whole run: earlier segments (before a resume) too
     wall_offset = (earlier[-1].get("wall_s") or 0.0) if earlier else 0.0
-    last_eval, chunks, record = None, 0, {}
-    interrupt = _StopOnSigint()
+    compile_offset = (earlier[-1].get("training/compile_s") or 0.0) if earlier else 0.0
+    records, last_eval = list(earlier), None
     try:
-        while (env_steps < end_steps and (max_chunks is None or chunks < max_chunks)
-               and not interrupt.requested):
+        for length in lengths:
+            if (max_chunks is not None and len(records) - len(earlier) >= max_chunks) or stop.signum:
+                break
             t = time.time()
-            carry, metrics = train_chunk(carry)
+            carry, metrics = chunks[length](carry)
             metrics = jax.device_get(metrics)
             elapsed = time.time() - t
             before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
-            chunks += 1
             _check_finite(metrics, env_steps, saved_at)
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
                 metrics.update(jax.device_get(evaluate(carry, _eval_key(config, env_steps))))
             metrics = _over_seeds(metrics, config.num_seeds)
             if "eval/episode_return" in metrics:
                 last_eval = float(metrics["eval/episode_return"])
-            metrics["training/sps"] = config.num_seeds * chunk_steps / elapsed  # all seeds together
+            metrics["training/sps"] = config.num_seeds * length * config.num_envs / elapsed  # all seeds
             metrics["training/updates_per_s"] = (
-                config.num_seeds * config.chunk_env_steps * config.updates_per_env_step / elapsed)
-            metrics["training/compile_s"] = compile_s
+                config.num_seeds * length * config.updates_per_env_step / elapsed)
+            metrics["training/compile_s"] = compile_offset + compile_s
             metrics["wall_s"] = wall_offset + time.time() - start
-            record = log.write(env_steps, metrics)
+            records.append(log.write(env_steps, metrics))
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
+            if bar.disable:
+                _say(_progress_line(run_dir.name, env_steps, end_steps, metrics, last_eval,
+                                    (env_steps - start_steps) / (time.time() - loop_start)))
             bar.update(env_steps - before)
             bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
                             ups=f"{metrics['training/updates_per_s']:.0f}",
                             eval=f"{last_eval:.1f}" if last_eval is not None else "-")
-        if saved_at != env_steps:  # stopped early (Ctrl-C, max_chunks): keep where it got to
+        if saved_at != env_steps:  # stopped early (a signal, max_chunks): keep where it got to
             saved_at = checkpointer.save(carry)
+    except OSError as err:  # the disk filled up, the folder went away: what is on disk stays valid
+        raise RunDirError(f"cannot write to run directory {str(run_dir)!r}: {err.strerror or err}; "
+                          f"{_kept(saved_at)}") from err
     finally:
-        interrupt.restore()
         bar.close()
         log.close()
         checkpointer.close()
-    if interrupt.requested:
-        tqdm.write(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}",
-                   file=sys.stderr)
-        raise KeyboardInterrupt
-
-    summary = {"env_steps": env_steps, "wall_s": time.time() - start, "compile_s": compile_s,
-               "eval/episode_return": record.get("eval/episode_return"),
-               "finished": env_steps >= end_steps, "run_dir": str(run_dir)}
+    if stop.signum:
+        _say(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}")
+        raise Stopped(stop.signum)
+    summary = summarize(run_dir, records, env_steps, finished=env_steps >= end_steps)
     if summary["finished"]:
-        write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
+        write_summary(run_dir, summary)
     return summary
 
 
-class _StopOnSigint:
-    """The first Ctrl-C asks the loop to stop after the current chunk (logged and checkpointed);
-    a second one interrupts at once."""
+def _say(line: str) -> None:
+    tqdm.write(line, file=sys.stderr)
+
+
+def _progress_line(name, env_steps, end_steps, metrics, last_eval, steps_per_s) -> str:
+    eta = (end_steps - env_steps) / steps_per_s if steps_per_s > 0 else float("nan")
+    return (f"{name}: {env_steps:,}/{end_steps:,} env steps, {metrics['training/sps']:,.0f} steps/s, "
+            f"{metrics['training/updates_per_s']:,.0f} updates/s, last eval "
+            f"{'-' if last_eval is None else f'{last_eval:.1f}'}, ETA {_duration(eta)}")
+
+
+def _duration(seconds: float) -> str:
+    if not np.isfinite(seconds):
+        return "-"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes // 60}h{minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m{secs:02d}s"
+
+
+class _StopRequests:
+    """SIGINT (Ctrl-C) and SIGTERM (what batch schedulers send) while a run trains: the first asks
+    the loop to stop after the current chunk (logged and checkpointed), a second stops at once.
+
+    Before training starts (compiling, warming up, restoring) nothing of the run is saved yet, so
+    either signal ends the process at once: XLA's compiler threads can neither be interrupted nor
+    joined, and an interpreter shutting down beside them can crash. Every file of the run dir is
+    written atomically, so stopping at any moment loses nothing already written.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
-        self.requested = False
-        self._previous = None
+        self.signum, self.training, self._previous = None, False, {}
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {s: signal.signal(s, self._first) for s in self.SIGNALS}
 
-    def _handle(self, signum, frame):
-        self.requested = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        print("stopping after the current chunk, then saving a checkpoint "
-              "(Ctrl-C again stops at once and keeps the last saved one)", file=sys.stderr)
+    def _first(self, signum, frame):
+        if not self.training:
+            self._exit(signum, "interrupted before training started: nothing was trained; the run dir can be started again")
+        self.signum = signum
+        for s in self.SIGNALS:
+            signal.signal(s, self._second)
+        _say("stopping after the current chunk, then saving a checkpoint "
+             "(Ctrl-C again stops at once and keeps the last saved one)")
+
+    def _second(self, signum, frame):
+        self._exit(signum, "stopped at once: the last saved checkpoint is kept")
+
+    @staticmethod
+    def _exit(signum, message):
+        print(message, file=sys.stderr, flush=True)
+        os._exit(128 + signum)
 
     def restore(self):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
 
 
 def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:
     bad = [part for part in ("critic", "actor") if not np.all(metrics.pop(f"training/finite_{part}"))]
     if bad:
-        kept = f"last good checkpoint: env step {last_good}" if last_good is not None else \
-            "no checkpoint had been saved yet"
         raise NonFiniteError(f"non-finite {' and '.join(bad)} loss or parameters in the chunk ending "
-                             f"at env step {env_steps}; stopped without saving ({kept})")
+                             f"at env step {env_steps}; stopped without saving ({_kept(last_good)})")
+
+
+def _kept(saved_at: int | None) -> str:
+    return (f"last good checkpoint: env step {saved_at}" if saved_at is not None else
+            "no checkpoint had been saved yet")
 
 
 def final_line(summary: dict) -> str:

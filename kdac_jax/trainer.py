@@ -27,7 +27,8 @@ def make_train(config) -> Trainer:
     - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
     - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
-      `compile_chunk(carry)` returns it compiled ahead of time;
+      `compile_chunk(carry, num_env_steps=config.chunk_env_steps)` returns the chunk of that many
+      vectorised steps compiled ahead of time (a shorter one ends a run, `config.chunk_lengths`);
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
       critic's Q_clip at the visited state-actions against the discounted returns obtained;
       `compile_evaluate(carry, key)` returns it compiled ahead of time.
@@ -78,10 +79,14 @@ def make_train(config) -> Trainer:
         metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
         return carry, metrics
 
-    def train_chunk(carry: TrainingCarry):
-        trace_counts["train_chunk"] += 1
-        carry, per_step = jax.lax.scan(env_step, carry, None, length=config.chunk_env_steps)
-        return carry, chunk_metrics(carry, per_step)
+    def chunk_of(length: int):
+        def train_chunk(carry: TrainingCarry):
+            trace_counts["train_chunk"] += 1
+            carry, per_step = jax.lax.scan(env_step, carry, None, length=length)
+            return carry, chunk_metrics(carry, per_step)
+
+        train_chunk = jax.vmap(train_chunk) if config.num_seeds > 1 else train_chunk
+        return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
 
     def evaluate(carry: TrainingCarry, key):
         trace_counts["evaluate"] += 1
@@ -89,19 +94,22 @@ def make_train(config) -> Trainer:
                                steps.clipped_at(carry.env_steps), key)
 
     if config.num_seeds > 1:  # independent agents side by side in one program: a leading seed axis
-        init, warmup, train_chunk = jax.vmap(init), jax.vmap(warmup), jax.vmap(train_chunk)
-        evaluate = jax.vmap(evaluate)
+        init, warmup, evaluate = jax.vmap(init), jax.vmap(warmup), jax.vmap(evaluate)
     carry_layout, chunk_layout = {}, {}
     if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
         shardings = carry_shardings(jax.eval_shape(init, initial_key(config)), mesh)
         carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
-    train_chunk = jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
+    train_chunk = chunk_of(config.chunk_env_steps)
+
+    def compile_chunk(carry, num_env_steps: int = config.chunk_env_steps):
+        chunk = train_chunk if num_env_steps == config.chunk_env_steps else chunk_of(num_env_steps)
+        return chunk.lower(carry).compile()
+
     evaluate = jax.jit(evaluate)
     return Trainer(init=jax.jit(init, **carry_layout),
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
-                   train_chunk=train_chunk,
-                   compile_chunk=lambda carry: train_chunk.lower(carry).compile(),
+                   train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate,
                    compile_evaluate=lambda carry, key: evaluate.lower(carry, key).compile(),
                    learner=learner, venv=venv, trace_counts=trace_counts)

@@ -33,18 +33,43 @@ def finished_run(tmp_path_factory):
     return out / "run"
 
 
-def corrupt(run_dir: pathlib.Path, how: str):
-    latest = max((p for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()),
-                 key=lambda p: int(p.name))
-    for path in (latest / "state").rglob("*"):
-        if path.is_file() and path.stat().st_size > 16:
-            data = path.read_bytes()
-            path.write_bytes(data[: len(data) // 2] if how == "truncate" else b"\x00" * len(data))
+def corrupt(run_dir: pathlib.Path, how: str, newest_only: bool = False):
+    """Zeroes or halves the state files of every checkpoint (or of the newest one)."""
+    steps = sorted((p for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()),
+                   key=lambda p: int(p.name))
+    for step in steps[-1:] if newest_only else steps:
+        for path in (step / "state").rglob("*"):
+            if path.is_file() and path.stat().st_size > 16:
+                data = path.read_bytes()
+                path.write_bytes(data[: len(data) // 2] if how == "truncate" else b"\x00" * len(data))
+
+
+EXTEND = ["--total_steps", "800", "--resume"]  # a finished run's resume would be a no-op
 
 
 def write(path: pathlib.Path, text: str) -> pathlib.Path:
     path.write_text(text)
     return path
+
+
+def write_bytes(path: pathlib.Path, data: bytes) -> pathlib.Path:
+    path.write_bytes(data)
+    return path
+
+
+def saved_config(folder: pathlib.Path, data: bytes) -> pathlib.Path:
+    """A run dir (killed before its first checkpoint) whose config.yaml holds `data`."""
+    (folder / "odd").mkdir()
+    write_bytes(folder / "odd" / "config.yaml", data)
+    return folder / "odd"
+
+
+def bad_log_line(folder: pathlib.Path, line: bytes) -> pathlib.Path:
+    """The finished run, with `line` as the second line of its metrics.jsonl."""
+    log = folder / "run" / "metrics.jsonl"
+    first, rest = log.read_bytes().split(b"\n", 1)
+    log.write_bytes(first + b"\n" + line + b"\n" + rest)
+    return folder / "run"
 
 
 # (id, extra args or a function of the case's folder returning them, expected message)
@@ -92,14 +117,36 @@ CASES = [
      "--config cannot be combined with --resume"),
     ("resume_incompatible", lambda d: ["--resume", str(d / "run"), "--num_quantiles", "8"],
      "cannot resume: the checkpoint was made with a different num_quantiles (4 -> 8)"),
-    ("resume_corrupt", lambda d: (corrupt(d / "run", "zero"), ["--resume", str(d / "run")])[-1],
-     "cannot be restored"),
-    ("resume_truncated", lambda d: (corrupt(d / "run", "truncate"), ["--resume", str(d / "run")])[-1],
-     "cannot be restored"),
+    ("resume_corrupt", lambda d: (corrupt(d / "run", "zero"), [*EXTEND, str(d / "run")])[-1],
+     "no checkpoint can be restored: checkpoint 600 in"),
+    ("resume_truncated", lambda d: (corrupt(d / "run", "truncate"), [*EXTEND, str(d / "run")])[-1],
+     "no checkpoint can be restored: checkpoint 600 in"),
     ("output_dir_not_writable", lambda d: ["--output_dir", str(write(d / "f", "x") / "runs")],
      "cannot write run directory"),
     ("output_dir_holds_run", lambda d: ["--output_dir", str(d), "--run_name", "run"],
      "already holds a run"),
+    ("run_name_is_a_file", lambda d: ["--output_dir", str(d), "--run_name", write(d / "f", "x").name],
+     "cannot write run directory"),
+    ("config_is_a_directory", lambda d: ["--config", str(d)], "is a directory, not a YAML file"),
+    ("config_not_utf8", lambda d: ["--config", str(write_bytes(d / "c.yaml", b"eta: \xff\n"))],
+     "is not UTF-8 text (byte 5)"),
+    ("config_mixed_key_types", lambda d: ["--config", str(write(d / "c.yaml", "1: 2\nfoo: 3\n"))],
+     "unknown keys [1, 'foo']"),
+    ("resume_empty_path", ["--resume", ""], "--resume needs a run directory"),
+    ("resume_with_run_name", lambda d: ["--resume", str(d / "run"), "--run_name", "x"],
+     "--run_name cannot be combined with --resume"),
+    ("resume_with_output_dir", lambda d: ["--resume", str(d / "run"), "--output_dir", str(d)],
+     "--output_dir cannot be combined with --resume"),
+    ("resume_empty_saved_config", lambda d: ["--resume", str(saved_config(d, b""))],
+     "must hold a mapping of field: value (it is empty)"),
+    ("resume_list_saved_config", lambda d: ["--resume", str(saved_config(d, b"- 1\n"))],
+     "must hold a mapping of field: value"),
+    ("resume_non_utf8_saved_config", lambda d: ["--resume", str(saved_config(d, b"eta: \xfe\n"))],
+     "is not UTF-8 text"),
+    ("resume_log_with_a_list_line", lambda d: ["--resume", str(bad_log_line(d, b"[1, 2]"))],
+     "metrics.jsonl' line 2 is not a JSON object with an integer env_steps"),
+    ("resume_log_with_non_utf8_line", lambda d: ["--resume", str(bad_log_line(d, b"\xff"))],
+     "metrics.jsonl' line 2 is not a JSON line (UnicodeDecodeError)"),
 ]
 
 

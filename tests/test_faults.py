@@ -38,8 +38,13 @@ def nan_injecting_make_train(from_env_steps: int, part: str):
             return trainer.train_chunk.__wrapped__(carry)
 
         poisoned = jax.jit(poisoned_chunk)
-        return dataclasses.replace(trainer, train_chunk=poisoned,
-                                   compile_chunk=lambda carry: poisoned.lower(carry).compile())
+
+        def compile_chunk(carry, num_env_steps=config.chunk_env_steps):  # a shorter last chunk: clean
+            if num_env_steps != config.chunk_env_steps:
+                return trainer.compile_chunk(carry, num_env_steps)
+            return poisoned.lower(carry).compile()
+
+        return dataclasses.replace(trainer, train_chunk=poisoned, compile_chunk=compile_chunk)
 
     return make
 

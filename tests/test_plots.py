@@ -66,3 +66,50 @@ def test_group_without_the_key_is_left_out_of_that_plot(tmp_path):
     steps, values = plots.group_curves([sac], "eval/q_bias")
     assert steps.size == 0
     assert plots.plot_q_bias({"KDAC": [a], "SAC": [sac]}, tmp_path / "q.png").stat().st_size > 0
+
+
+def test_plots_skip_what_they_cannot_use_and_say_so(tmp_path):
+    good = fake_run(tmp_path / "good", {0: [1, 2, 3, 4], 1: [3, 4, 5, 6]})
+    (good / "config.yaml").write_text("env: ant\n")
+    short = fake_run(tmp_path / "short", {0: [2, 3, 4]})
+    with open(short / "metrics.jsonl", "ab") as f:
+        f.write(b'[1, 2]\n{"eval/episode_return": 1.0}\n\xff\n')
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "metrics.jsonl").write_text("")
+    no_eval = tmp_path / "no_eval"
+    no_eval.mkdir()
+    (no_eval / "metrics.jsonl").write_text('{"env_steps": 100, "training/critic_loss": 1.0}\n')
+    out = tmp_path / "plots"
+    proc = subprocess.run([sys.executable, "-m", "kdac_jax.plots", "--group", f"A={good},{short}",
+                           "--group", f"B={empty},{no_eval}", "--threshold", "3", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    warnings = proc.stderr.splitlines()
+    log = short / "metrics.jsonl"
+    for n, why in ((4, "not a JSON object with an integer env_steps"),
+                   (5, "not a JSON object with an integer env_steps"), (6, "not a JSON line")):
+        assert any(w.startswith(f"warning: {log} line {n} is {why}") for w in warnings), proc.stderr
+    assert f"warning: {empty}: no record has eval/episode_return" in proc.stderr
+    assert "warning: no eval/episode_return for B" in proc.stderr
+    for name in ("learning_curves.png", "q_bias.png", "steps_to_threshold.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    assert plots.env_names({"A": [good, short]}) == "ant"
+    assert plots.common_end_note([good, short], "eval/episode_return") == (
+        "; runs cut to their common end, 300 of 400 steps")
+    assert plots.common_end_note([good], "eval/episode_return") == ""
+
+
+def test_steps_to_threshold_bars_use_the_seeds_that_reach_it(tmp_path, monkeypatch):
+    run = fake_run(tmp_path / "a", {0: [1, 5, 9], 1: [0, 0, 2], 2: [7, 7, 7]})
+    bars = {}
+
+    def bar(self, labels, means, yerr, capsize):
+        bars.update(labels=list(labels), means=list(means), stds=list(yerr))
+
+    import matplotlib.axes
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "bar", bar)
+    plots.plot_steps_to_threshold({"A": [run]}, 5.0, tmp_path / "s.png")
+    assert bars == {"labels": ["A"], "means": [150.0], "stds": [50.0]}  # seeds at 200 and 100

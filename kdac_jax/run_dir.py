@@ -1,0 +1,166 @@
+"""A run directory: making one, who owns it, what it holds, and its summary.
+
+A run dir holds config.yaml (the resolved config), metrics.jsonl, tb/, checkpoints/ and, once the
+run has finished, summary.json. One process at a time owns it, through an OS lock on its `.lock`
+file: the OS releases the lock when the owner ends, however it ends (SIGKILL included), so a lock
+is never stale.
+"""
+
+import fcntl
+import json
+import os
+import pathlib
+import shutil
+import struct
+import sys
+import time
+
+import yaml
+
+from kdac_jax import checkpoint
+from kdac_jax import config as config_lib
+from kdac_jax.metrics_log import read_metrics
+
+LOCK_FILE = ".lock"
+_held: dict[str, object] = {}  # run dirs this process owns -> their open lock files
+
+
+class RunDirError(RuntimeError):
+    """The output directory cannot hold this run, or another process owns it."""
+
+
+def write_atomic(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def claim(run_dir) -> None:
+    """Makes this process the owner of `run_dir` until it ends (or `release`); RunDirError naming
+    the owner's pid when another process owns it. Claiming a dir this process owns is a no-op.
+
+    The lock is a POSIX record lock (`fcntl.lockf`) on an empty file, so taking it writes nothing.
+    """
+    path = pathlib.Path(run_dir).resolve()
+    if str(path) in _held:
+        return
+    try:
+        lock = open(path / LOCK_FILE, "a")
+    except OSError as err:
+        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
+    try:
+        fcntl.lockf(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        owner = _lock_owner(lock)
+        lock.close()
+        raise RunDirError(f"run directory {str(run_dir)!r} is in use by another process"
+                          f"{f' (pid {owner})' if owner else ''}; wait for it to end, or stop it "
+                          "(Ctrl-C or SIGTERM saves a checkpoint) and then --resume") from None
+    _held[str(path)] = lock
+
+
+def release(run_dir) -> None:
+    lock = _held.pop(str(pathlib.Path(run_dir).resolve()), None)
+    if lock is not None:
+        lock.close()  # closing the file drops the lock
+
+
+def _lock_owner(lock) -> int | None:
+    """The pid holding `lock`'s file, where the platform says (struct flock of Linux)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    query = struct.pack("hhqqi", fcntl.F_WRLCK, os.SEEK_SET, 0, 0, 0)
+    try:
+        answer = fcntl.fcntl(lock, fcntl.F_GETLK, query)
+    except OSError:
+        return None
+    kind, _, _, _, pid = struct.unpack("hhqqi", answer)
+    return pid if kind != fcntl.F_UNLCK and pid > 0 else None
+
+
+def never_ran(run_dir) -> bool:
+    """True for a dir that has nothing trained in it: no checkpoint, no complete log record, no
+    summary (a run stopped while compiling or during its first chunk)."""
+    run_dir = pathlib.Path(run_dir)
+    return (not (run_dir / "summary.json").exists() and not read_metrics(run_dir)
+            and checkpoint.latest_step(run_dir) is None)
+
+
+def new_run_dir(config) -> pathlib.Path:
+    """Creates this run's directory, owned by this process, with its resolved config.
+
+    Refuses a dir that holds a run; one where nothing was trained yet (stopped while compiling)
+    is started again in place.
+    """
+    env = config.env.replace(":", "-")  # gym:Ant-v5 -> gym-Ant-v5
+    name = config.run_name or f"{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = pathlib.Path(config.output_dir) / name
+    if run_dir.is_dir() and any(run_dir.iterdir()) and not never_ran(run_dir):
+        raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
+                          "resume it with --resume, or pick another --run_name / --output_dir")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
+    claim(run_dir)
+    try:
+        write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
+        if (run_dir / "metrics.jsonl").exists():  # at most a partial line of the stopped attempt
+            write_atomic(run_dir / "metrics.jsonl", "")
+    except OSError as err:
+        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
+    return run_dir
+
+
+def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
+    """The saved run's config with `overrides`; refuses changes to what the saved state means."""
+    run_dir = pathlib.Path(run_dir)
+    if not (run_dir / "config.yaml").is_file():
+        raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
+    if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
+        saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))
+    else:
+        saved = checkpoint.load_config(run_dir)
+    requested = config_lib.from_dict({**config_lib.to_dict(saved), **overrides})
+    checkpoint.check_compatible(saved, requested)
+
+    def refuse(number, reason):
+        raise RunDirError(f"{str(run_dir / 'metrics.jsonl')!r} line {number} is {reason}; "
+                          "fix or delete that line, then resume")
+
+    read_metrics(run_dir, on_bad_line=refuse)  # the resume rewrites the log: refuse one it cannot read
+    return requested
+
+
+def remove_if_never_ran(run_dir) -> None:
+    """Deletes a run dir this process made when nothing was trained in it (a run that failed to
+    start leaves no directory behind)."""
+    run_dir = pathlib.Path(run_dir)
+    if run_dir.is_dir() and never_ran(run_dir):
+        release(run_dir)
+        shutil.rmtree(run_dir)
+
+
+def finished_at(run_dir, config) -> int | None:
+    """The env step of the newest checkpoint when it is the end of a run of `config`, else None."""
+    step = checkpoint.latest_step(run_dir)
+    return step if step is not None and step >= config.end_env_steps else None
+
+
+def summarize(run_dir, records: list[dict], env_steps: int, finished: bool) -> dict:
+    """The summary of a run from its whole log: times summed over every segment (resumes
+    included), the last evaluation."""
+    last = records[-1] if records else {}
+    evals = [r for r in records if "eval/episode_return" in r]
+    return {"env_steps": env_steps, "wall_s": last.get("wall_s", 0.0),
+            "compile_s": last.get("training/compile_s", 0.0),
+            "eval/episode_return": evals[-1]["eval/episode_return"] if evals else None,
+            "eval_env_steps": evals[-1]["env_steps"] if evals else None,
+            "finished": finished, "run_dir": str(run_dir)}
+
+
+def write_summary(run_dir, summary: dict) -> None:
+    write_atomic(pathlib.Path(run_dir) / "summary.json", json.dumps(summary, indent=2))

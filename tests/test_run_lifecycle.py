@@ -1,0 +1,212 @@
+"""A run's life through the real CLI: exact step counts, resume of a finished run, extending it,
+signals, one process per run dir, restarting a run that never trained, unrestorable checkpoints,
+a full disk and device memory."""
+
+import errno
+import hashlib
+import json
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import pytest
+
+from kdac_jax import checkpoint, cli, runner
+from kdac_jax.metrics_log import MetricsLog, read_metrics
+
+from conftest import cli_flags, tiny_config
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SMALL = dict(episode_length=20, actor_hidden=(16,), critic_hidden=(16,), num_quantiles=4,
+             mc_samples=2, update_ratio=0.25, eval_episodes=2, buffer_size=2000)
+# 1130 is neither a whole number of chunks (200 env steps) nor of vectorised steps (4 envs)
+FLAGS = cli_flags(**SMALL, total_steps=1130, eval_every=1000, checkpoint_every=400)
+LONG = cli_flags(**SMALL, total_steps=400_000, checkpoint_every=100_000)
+
+
+def train(*args, timeout=300):
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def start(*args):
+    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def hashes(folder: pathlib.Path) -> dict:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def wait_for_records(run_dir: pathlib.Path, count: int, proc, timeout=180):
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if len(read_metrics(run_dir)) >= count:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"no {count} records in {run_dir}: {proc.poll()}")
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished")
+    proc = train(*FLAGS, "--output_dir", str(out), "--run_name", "run")
+    assert proc.returncode == 0, proc.stderr
+    return out / "run", proc
+
+
+def test_chunk_lengths_end_the_run_exactly():
+    config = tiny_config(total_steps=1130, num_envs=4, warmup_steps=200, log_every=200)
+    assert config.end_env_steps == 1132  # whole vectorised steps of 4 envs, never whole chunks
+    lengths = config.chunk_lengths(config.warmup_env_steps * config.num_envs)
+    assert lengths == [50] * 4 + [33] and 200 + 4 * sum(lengths) == 1132
+    assert config.chunk_lengths(1000) == [33] and config.chunk_lengths(1132) == []
+
+
+def test_total_steps_is_honoured_in_logs_and_summary(finished):
+    run_dir, proc = finished
+    assert "total_steps=1,130 runs as 1,132 env steps" in proc.stderr
+    assert proc.stdout.strip().endswith(f"run dir {run_dir}")
+    steps = [r["env_steps"] for r in read_metrics(run_dir)]
+    assert steps == [400, 600, 800, 1000, 1132]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_steps"] == 1132 and summary["eval_env_steps"] == 1132
+    assert checkpoint.latest_step(run_dir) == 1132
+    # no TTY: one plain line per chunk, and the compile announced and timed
+    assert "compiling the training chunk" in proc.stderr and "compiled in" in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("run: ")]
+    assert len(lines) == 5 and lines[-1].startswith("run: 1,132/1,132 env steps")
+    assert all("steps/s" in line and "ETA" in line for line in lines)
+    assert "import warp" not in proc.stdout + proc.stderr
+
+
+def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished[0], run_dir)
+    before = hashes(run_dir)
+    proc = train("--resume", str(run_dir))
+    assert proc.returncode == 0, proc.stderr
+    assert "finished at 1,132 of 1,132 env steps; nothing to do" in proc.stderr
+    assert "compiling" not in proc.stderr and hashes(run_dir) == before
+    first = json.loads((run_dir / "summary.json").read_text())
+
+    proc = train("--resume", str(run_dir), "--total_steps", "1500", "--no_progress")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_steps"] == 1500 and checkpoint.latest_step(run_dir) == 1500
+    records = read_metrics(run_dir)
+    assert [r["env_steps"] for r in records][-3:] == [1132, 1332, 1500]
+    # times add up over both segments
+    assert summary["wall_s"] > first["wall_s"] and summary["compile_s"] > first["compile_s"]
+    assert all(b["wall_s"] > a["wall_s"] for a, b in zip(records, records[1:]))
+
+
+def test_sigterm_while_training_saves_a_checkpoint_and_resumes(tmp_path):
+    """As the first Ctrl-C does (tests/test_faults.py): batch schedulers stop jobs with SIGTERM."""
+    sig = signal.SIGTERM
+    proc = start(*LONG, "--output_dir", str(tmp_path), "--run_name", "s")
+    wait_for_records(tmp_path / "s", 2, proc)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err
+    assert "interrupted: saved checkpoint at env step" in err and "Traceback" not in err
+    step = checkpoint.latest_step(tmp_path / "s")
+    assert step == read_metrics(tmp_path / "s")[-1]["env_steps"]
+    resumed = train("--resume", str(tmp_path / "s"), "--total_steps", str(step + 200))
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((tmp_path / "s" / "summary.json").read_text())["env_steps"] == step + 200
+
+
+def test_signal_while_compiling_exits_cleanly_and_the_dir_starts_again(tmp_path):
+    proc = start(*FLAGS, "--output_dir", str(tmp_path), "--run_name", "c")
+    deadline = time.time() + 120
+    while not (tmp_path / "c" / "config.yaml").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # inside the compile (about 10 s here)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert "interrupted before training started" in err and "Traceback" not in err
+    assert not read_metrics(tmp_path / "c") and checkpoint.latest_step(tmp_path / "c") is None
+    again = train(*FLAGS, "--output_dir", str(tmp_path), "--run_name", "c")  # no --resume needed
+    assert again.returncode == 0, again.stderr
+    assert json.loads((tmp_path / "c" / "summary.json").read_text())["env_steps"] == 1132
+
+
+def test_a_run_dir_is_owned_by_one_process(tmp_path):
+    run_dir = tmp_path / "o"
+    first = start(*LONG, "--output_dir", str(tmp_path), "--run_name", "o")
+    wait_for_records(run_dir, 2, first)
+    second = train("--resume", str(run_dir))
+    assert second.returncode == 2, second.stderr
+    assert f"is in use by another process (pid {first.pid})" in second.stderr
+    assert "Traceback" not in second.stderr
+    again = train(*LONG, "--output_dir", str(tmp_path), "--run_name", "o")
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+    wait_for_records(run_dir, 4, first)  # the first run goes on writing its own log
+    first.send_signal(signal.SIGINT)
+    _, err = first.communicate(timeout=120)
+    assert first.returncode == cli.EXIT_INTERRUPTED, err
+    records = read_metrics(run_dir)
+    steps = [r["env_steps"] for r in records]
+    assert steps == sorted(steps) and len(steps) >= 4 and steps[-1] == checkpoint.latest_step(run_dir)
+    # the OS dropped the lock with the process: the dir resumes at once
+    resumed = train("--resume", str(run_dir), "--total_steps", str(steps[-1] + 200))
+    assert resumed.returncode == 0, resumed.stderr
+
+
+def test_resume_falls_back_to_the_newest_checkpoint_that_restores(finished, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished[0], run_dir)
+    newest = run_dir / "checkpoints" / "1132"
+    for path in (newest / "state").rglob("*"):
+        if path.is_file() and path.stat().st_size > 16:
+            path.write_bytes(b"\0" * path.stat().st_size)
+    corrupt = hashes(newest)
+    proc = train("--resume", str(run_dir), "--total_steps", "1500")
+    assert proc.returncode == 0, proc.stderr
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "checkpoint 1132 in" in warnings[0]
+    assert "resuming from checkpoint 800" in warnings[0] and "ERROR:absl" not in proc.stderr
+    moved = run_dir / "unrestorable_checkpoints" / "1132"
+    assert hashes(moved) == corrupt  # kept as it was, out of the way
+    assert [r["env_steps"] for r in read_metrics(run_dir)] == [400, 600, 800, 1000, 1200, 1400, 1500]
+    assert checkpoint.latest_step(run_dir) == 1500
+
+
+def test_full_disk_stops_with_a_message_and_keeps_the_last_checkpoint(tmp_path, monkeypatch, capsys):
+    write = MetricsLog.write
+
+    def write_until_full(self, env_steps, metrics):
+        if env_steps > 800:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write(self, env_steps, metrics)
+
+    monkeypatch.setattr(MetricsLog, "write", write_until_full)
+    assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "d"]) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "error: cannot write to run directory" in err and "No space left on device" in err
+    assert "last good checkpoint: env step 800" in err
+    assert checkpoint.latest_step(tmp_path / "d") == 800
+    config = runner.resume_config(tmp_path / "d", {})
+    template = runner.make_train(config).init(jax.random.PRNGKey(0))
+    assert int(checkpoint.restore(tmp_path / "d", template, config).env_steps) == 800
+
+
+def test_out_of_device_memory_names_the_sizes_and_leaves_no_run_dir(tmp_path, monkeypatch, capsys):
+    def make_train(config):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 1.00TiB")
+
+    monkeypatch.setattr(runner, "make_train", make_train)
+    assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "m"]) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "error: out of memory for this run (num_envs=4, num_seeds=1, buffer_size=2,000" in err
+    assert not (tmp_path / "m").exists()
