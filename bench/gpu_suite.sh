@@ -17,7 +17,7 @@ for s in $sections; do
   case $s in
     env) run env 240 env_throughput.py --envs ant,halfcheetah,walker2d --num_envs 64,1024,4096 --steps 200 ;;
     env_ant) run env_ant 150 env_throughput.py --envs ant --num_envs 64,1024,4096 --steps 500 ;;
-    kdac_sac_64) run kdac_sac_64 200 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 15 ;;
+    kdac_sac_64) run kdac_sac_64 420 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 15 ;;
     kdac_sac_1024) run kdac_sac_1024 200 train_throughput.py --env ant --num_envs 1024 --updates_per_env_step 16 --chunk_env_steps 100 --seconds 15 --sac_epoch_vec_steps 100 ;;
     update) run update 150 update_variants.py --updates 1000 ;;  # update only, paper sizes, fp32 + bf16 target
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;

@@ -91,11 +91,10 @@ def main():
     rows = []
     for algo in args.algos.split(","):
         rows.append({"kdac": kdac, "brax_sac": brax_sac}[algo](args))
-        print(rows[-1], flush=True)
-    if len(rows) == 2:
-        rows.append({"algo": "ratio_kdac_over_sac",
-                     "env_steps_per_s": rows[0]["env_steps_per_s"] / rows[1]["env_steps_per_s"]})
-    write_results(args.out, rows, "train_throughput")
+        if len(rows) == 2:
+            rows.append({"algo": "ratio_kdac_over_sac",
+                         "env_steps_per_s": rows[0]["env_steps_per_s"] / rows[1]["env_steps_per_s"]})
+        write_results(args.out, rows, "train_throughput")  # after each algo: a time limit keeps the first
 
 
 if __name__ == "__main__":
