@@ -174,10 +174,10 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     obs_size, action_size = env_sizes(config)
     actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
     template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))
+    if not 0 <= seed_index < config.num_seeds:
+        raise CheckpointError(f"seed_index={seed_index} is invalid: the run has "
+                              f"{config.num_seeds} seed(s) (0 to {config.num_seeds - 1})")
     if config.num_seeds > 1:
-        if not 0 <= seed_index < config.num_seeds:
-            raise CheckpointError(f"seed_index={seed_index} is invalid: the run has "
-                                  f"{config.num_seeds} seeds (0 to {config.num_seeds - 1})")
         template = jax.tree.map(lambda x: jnp.zeros((config.num_seeds, *x.shape), x.dtype), template)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
     manager = _manager(run_dir, read_only=True)

@@ -98,20 +98,31 @@ def new_run_dir(config) -> pathlib.Path:
     env = config.env.replace(":", "-")  # gym:Ant-v5 -> gym-Ant-v5
     name = config.run_name or f"{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = pathlib.Path(config.output_dir) / name
-    if run_dir.is_dir() and any(run_dir.iterdir()) and not never_ran(run_dir):
+    cannot = lambda err: RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}")
+    try:
+        holds_run = run_dir.is_dir() and any(run_dir.iterdir()) and not never_ran(run_dir)
+        missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
+    except OSError as err:  # e.g. a name too long for the file system
+        raise cannot(err) from None
+    if holds_run:
         raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
                           "resume it with --resume, or pick another --run_name / --output_dir")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
+        for made in missing:  # what this call made before it failed (e.g. a name too long)
+            try:
+                made.rmdir()  # only ever an empty one
+            except OSError:
+                continue
+        raise cannot(err) from None
     claim(run_dir)
     try:
         write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
         if (run_dir / "metrics.jsonl").exists():  # at most a partial line of the stopped attempt
             write_atomic(run_dir / "metrics.jsonl", "")
     except OSError as err:
-        raise RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}") from None
+        raise cannot(err) from None
     return run_dir
 
 

@@ -119,7 +119,6 @@ def _train(config, run_dir, resume, progress, max_chunks, stop):
                 moved.parent.mkdir(exist_ok=True)
                 os.replace(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
                 _say(f"warning: {reason}; moved it to {moved}, resuming from checkpoint {step}")
-            write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
             earlier = _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
         lengths = config.chunk_lengths(int(np.max(carry.env_steps)) if resume else
                                        config.warmup_env_steps * config.num_envs)
@@ -159,6 +158,8 @@ def _train(config, run_dir, resume, progress, max_chunks, stop):
             elapsed = time.time() - t
             before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
             _check_finite(metrics, env_steps, saved_at)
+            if resume and len(records) == len(earlier):  # the resumed config trains: record it
+                write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
                 metrics.update(jax.device_get(evaluate(carry, _eval_key(config, env_steps))))
             metrics = _over_seeds(metrics, config.num_seeds)

@@ -127,6 +127,7 @@ CASES = [
      "already holds a run"),
     ("run_name_is_a_file", lambda d: ["--output_dir", str(d), "--run_name", write(d / "f", "x").name],
      "cannot write run directory"),
+    ("run_name_too_long", ["--run_name", "r" * 300], "cannot write run directory"),
     ("config_is_a_directory", lambda d: ["--config", str(d)], "is a directory, not a YAML file"),
     ("config_not_utf8", lambda d: ["--config", str(write_bytes(d / "c.yaml", b"eta: \xff\n"))],
      "is not UTF-8 text (byte 5)"),

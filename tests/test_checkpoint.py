@@ -125,6 +125,8 @@ def test_exported_policy_matches_actor(tmp_path):
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, 2))
     np.testing.assert_array_equal(policy(obs), trainer.learner.policy(carry.train_state.actor_params, obs))
     assert policy(obs).shape == (5, 2) and float(jnp.max(jnp.abs(policy(obs)))) <= 1.0
+    with pytest.raises(checkpoint.CheckpointError, match=r"seed_index=1 is invalid: the run has 1 seed"):
+        checkpoint.load_policy(run_dir, seed_index=1)
 
 
 KILL_SCRIPT = """

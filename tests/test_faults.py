@@ -72,6 +72,20 @@ def test_cli_exits_nonzero_on_nan(tmp_path, monkeypatch, capsys):
     assert "error: non-finite critic" in err and "env step 600" in err
 
 
+def test_diverging_resume_leaves_the_saved_config_as_it_was(tmp_path, monkeypatch, capsys):
+    """A resume whose override diverges in its first chunk keeps config.yaml naming what the kept
+    checkpoint was trained with, not the override."""
+    args = [*cli_flags(total_steps=1000, num_quantiles=4, mc_samples=2, update_ratio=0.25,
+                       buffer_size=1000), "--output_dir", str(tmp_path), "--run_name", "r"]
+    assert cli.main(args) == 0
+    saved = (tmp_path / "r" / "config.yaml").read_bytes()
+    monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(0, "actor"))
+    resume = ["--resume", str(tmp_path / "r"), "--total_steps", "1400", "--actor_lr", "1e3"]
+    assert cli.main(resume) == cli.EXIT_DIVERGED
+    assert "actor loss or parameters in the chunk ending at env step 1200" in capsys.readouterr().err
+    assert (tmp_path / "r" / "config.yaml").read_bytes() == saved
+
+
 def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
     args = [sys.executable, str(ROOT / "train.py"), *cli_flags(
         total_steps=200000, num_quantiles=4, mc_samples=2, update_ratio=0.25, buffer_size=1000,
