@@ -139,6 +139,18 @@ def test_signal_while_compiling_exits_cleanly_and_the_dir_starts_again(tmp_path)
     assert json.loads((tmp_path / "c" / "summary.json").read_text())["env_steps"] == 1132
 
 
+@pytest.mark.parametrize("after_s", [0.3, 1.0, 2.0])
+def test_signal_while_starting_up_exits_cleanly(tmp_path, after_s):
+    """Imports (jaxlib, numpy, mujoco) and config: a KeyboardInterrupt raised inside a C
+    extension's import would turn into an ImportError or an abort; train.py stops at once instead."""
+    proc = start(*FLAGS, "--output_dir", str(tmp_path), "--run_name", "u")
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert "interrupted" in err and "Traceback" not in err
+
+
 def test_a_run_dir_is_owned_by_one_process(tmp_path):
     run_dir = tmp_path / "o"
     first = start(*LONG, "--output_dir", str(tmp_path), "--run_name", "o")
