@@ -10,5 +10,5 @@ for variant in "$@"; do
   start=$(date +%s)
   bash "$(dirname "$0")/diagnose_ant.sh" "$runs" "$variant" 2>&1 | grep -e '^done' -e rror
   echo "$variant: $(( $(date +%s) - start )) s"
-  cp "$runs/$variant/metrics.jsonl" "$out/$variant.metrics.jsonl" 2>/dev/null
+  for f in metrics.jsonl config.yaml summary.json; do cp "$runs/$variant/$f" "$out/$variant.$f" 2>/dev/null; done
 done

@@ -165,6 +165,17 @@ class KDACConfig:
         """Environment steps the run takes in all, warmup included."""
         return (self.warmup_env_steps + self.learning_env_steps) * self.num_envs
 
+    def unclipped_from(self) -> float | None:
+        """The fraction of the run from which eq. 23 gives K = 0 although k_end > 0, because
+        floor(k x N) < 1 (e.g. the ant preset's k_end 0.01 with N = 25); None when it never does."""
+        n, k_start, k_end = self.num_quantiles, self.k_start, self.k_end
+        if k_end == 0 or k_end * n >= 1:
+            return None
+        if k_start * n < 1:
+            return 0.0
+        fraction = (k_start - 1 / n) / (k_start - k_end) * self.k_decay
+        return fraction if fraction < 1 else None
+
     def chunk_lengths(self, env_steps: int) -> list[int]:
         """Vectorised steps of each chunk still to run from `env_steps` on: whole chunks, then one
         shorter chunk where the run's end is not a whole number of chunks past the warmup."""

@@ -100,6 +100,11 @@ def _train(config, run_dir, resume, progress, max_chunks, stop):
     if config.end_env_steps != config.total_steps:
         _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
              f"(whole vectorised steps of num_envs={config.num_envs})")
+    unclipped = config.unclipped_from()
+    if unclipped is not None:
+        _say(f"warning: k_end={config.k_end} with num_quantiles={config.num_quantiles} clips no "
+             f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on; at N = 25 the ant "
+             "preset did not learn where N = 100 did (docs/RESULTS.md)")
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)

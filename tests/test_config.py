@@ -95,3 +95,16 @@ def test_unknown_fields_and_yaml_keys_are_errors(tmp_path):
 def test_config_is_frozen():
     with pytest.raises(Exception):
         KDACConfig().eta = 3.0
+
+
+def test_unclipped_from_is_where_eq_23_reaches_zero():
+    from kdac_jax import losses
+
+    config = tiny_config(num_quantiles=25, k_start=0.1, k_end=0.01, k_decay=0.4, total_steps=100_000)
+    start = config.unclipped_from()
+    assert abs(start - 0.6 / 0.9 * 0.4) < 1e-9  # about 27 % of the run
+    k = lambda t: int(losses.num_clipped_quantiles(t, 100_000, 25, 0.1, 0.01, 0.4))
+    assert k(int(start * 100_000) - 100) == 1 and k(int(start * 100_000) + 100) == 0
+    assert tiny_config(num_quantiles=200, k_start=0.1, k_end=0.01).unclipped_from() is None
+    assert tiny_config(num_quantiles=4, k_start=0.1, k_end=0.01).unclipped_from() == 0.0
+    assert tiny_config(num_quantiles=25, k_start=0.1, k_end=0.0).unclipped_from() is None
