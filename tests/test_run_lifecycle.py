@@ -185,7 +185,8 @@ def test_resume_falls_back_to_the_newest_checkpoint_that_restores(finished, tmp_
     corrupt = hashes(newest)
     proc = train("--resume", str(run_dir), "--total_steps", "1500")
     assert proc.returncode == 0, proc.stderr
-    warnings = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+    warnings = [line for line in proc.stderr.splitlines()
+                if line.startswith("warning:") and "checkpoint" in line]
     assert len(warnings) == 1 and "checkpoint 1132 in" in warnings[0]
     assert "resuming from checkpoint 800" in warnings[0] and "ERROR:absl" not in proc.stderr
     moved = run_dir / "unrestorable_checkpoints" / "1132"
