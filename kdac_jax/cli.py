@@ -10,25 +10,50 @@ EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
 
 
+# --help groups: (title, first field of the group); fields follow KDACConfig's order
+HELP_GROUPS = (("environment", "env"), ("devices and seeds", "num_devices"),
+               ("networks", "actor_hidden"), ("optimisation and replay", "actor_lr"),
+               ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
+               ("logging, evaluation, checkpoints", "log_every"))
+CHOICES = {"backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
+           "act_with": "{target,online}"}
+
+
+def _metavar(name: str, default) -> str:
+    if name in CHOICES:
+        return CHOICES[name]
+    if isinstance(default, tuple):
+        return "[INT,...]"
+    return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}[type(default)]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="train.py", allow_abbrev=False,
-        description="Train KDAC on MJX environments. Defaults: the paper's hyperparameters, then "
-                    "configs/<env>.yaml, then --config FILE, then the flags below.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        description="Train KDAC on MJX environments. Each value comes from, last one winning: the "
+                    "paper's defaults (shown below), the env's preset (configs/<env>.yaml; fields "
+                    "marked 'preset'), --config FILE, then these flags. Values use YAML syntax.")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="YAML file of config fields applied over the env preset")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
-                        help="continue the run in RUN_DIR from its latest checkpoint "
-                             "(flags given here override its saved config where allowed)")
-    parser.add_argument("--no_progress", action="store_true", help="hide the progress bar")
+                        help="continue the run in RUN_DIR from its newest checkpoint (flags given "
+                             "here override its saved config where allowed)")
+    parser.add_argument("--no_progress", action="store_true",
+                        help="one plain line per chunk instead of a progress bar")
     docs = config_lib.field_docs()
     defaults = config_lib.KDACConfig()
+    in_presets = config_lib.preset_fields()
+    starts = dict((first, title) for title, first in HELP_GROUPS)
+    group = parser
     for name in config_lib.field_names():
+        if name in starts:
+            group = parser.add_argument_group(starts[name])
         default = getattr(defaults, name)
-        shown = list(default) if isinstance(default, tuple) else default
-        parser.add_argument(f"--{name}", metavar="VALUE", default=None,
-                            help=f"{docs.get(name, '')} (default {shown!r}, or the preset's)")
+        shown = "[" + ", ".join(map(str, default)) + "]" if isinstance(default, tuple) else (
+            str(default).lower() if isinstance(default, bool) else repr(default))
+        note = f"default {shown}" + ("; preset" if name in in_presets else "")
+        group.add_argument(f"--{name}", metavar=_metavar(name, default), default=None,
+                           help=f"{docs.get(name, '')} ({note})")
     return parser
 
 
@@ -69,7 +94,7 @@ def main(argv=None) -> int:
     print(f"run dir: {run_dir}", file=sys.stderr)
     try:
         summary = runner.train(config, run_dir, resume=args.resume is not None,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, exit_at_once=True)
     except (checkpoint.CheckpointError, runner.RunDirError) as err:
         return _bad_start(f"error: {err}", run_dir, args)
     except jax.errors.JaxRuntimeError as err:

@@ -310,6 +310,11 @@ def _coerce(name: str, value):
     return value
 
 
+def preset_fields() -> set[str]:
+    """The fields some shipped preset sets (they may differ from the defaults for some envs)."""
+    return {key for path in CONFIG_DIR.glob("*.yaml") for key in load_yaml(path)} - {"env"}
+
+
 def preset_path(env: str) -> pathlib.Path:
     """configs/<env>.yaml; for gym:<Task>-v<k>, configs/gym_<task>.yaml (e.g. gym_halfcheetah)."""
     if env.startswith("gym:"):

@@ -74,26 +74,30 @@ def _over_seeds(metrics: dict, num_seeds: int) -> dict:
     return out
 
 
-def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None):
+def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None,
+          on_record=None, exit_at_once: bool = False):
     """Runs (or resumes) training in `run_dir`; returns the final summary dict.
 
     The process owns `run_dir` while it trains (`kdac_jax.run_dir.claim`). `progress` shows a
     progress bar when stderr is a terminal; otherwise (or with `progress=False`) one line per chunk.
-    `max_chunks` stops after that many chunks of this call (used to test interrupted runs).
+    `on_record(record)` is called with each log record as it is written. `max_chunks` stops after
+    that many chunks of this call (used to test interrupted runs). A signal that must stop the run
+    at once (see `_StopRequests`) ends the process with `exit_at_once` (the CLI), else raises
+    KeyboardInterrupt (a notebook's kernel lives on).
     Raises NonFiniteError when training diverges (the last good checkpoint stays on disk), and
     `Stopped` after SIGINT or SIGTERM (a checkpoint of where it got to is saved first).
     """
     run_dir = pathlib.Path(run_dir)
     claim(run_dir)
-    stop = _StopRequests()
+    stop = _StopRequests(exit_at_once)
     try:
-        return _train(config, run_dir, resume, progress, max_chunks, stop)
+        return _train(config, run_dir, resume, progress, max_chunks, on_record, stop)
     finally:
         stop.restore()
         release(run_dir)
 
 
-def _train(config, run_dir, resume, progress, max_chunks, stop):
+def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     if config.compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
     start = time.time()
@@ -176,6 +180,8 @@ def _train(config, run_dir, resume, progress, max_chunks, stop):
             metrics["training/compile_s"] = compile_offset + compile_s
             metrics["wall_s"] = wall_offset + time.time() - start
             records.append(log.write(env_steps, metrics))
+            if on_record is not None:
+                on_record(records[-1])
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
             if bar.disable:
@@ -226,15 +232,17 @@ class _StopRequests:
     the loop to stop after the current chunk (logged and checkpointed), a second stops at once.
 
     Before training starts (compiling, warming up, restoring) nothing of the run is saved yet, so
-    either signal ends the process at once: XLA's compiler threads can neither be interrupted nor
-    joined, and an interpreter shutting down beside them can crash. Every file of the run dir is
-    written atomically, so stopping at any moment loses nothing already written.
+    either signal stops it at once: with `exit_at_once` (the CLI) by ending the process, because
+    XLA's compiler threads can neither be interrupted nor joined and an interpreter shutting down
+    beside them can crash; otherwise (Python, a notebook) by raising KeyboardInterrupt. Every file
+    of the run dir is written atomically, so stopping at any moment loses nothing already written.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self):
+    def __init__(self, exit_at_once: bool):
         self.signum, self.training, self._previous = None, False, {}
+        self.exit_at_once = exit_at_once
         if threading.current_thread() is threading.main_thread():
             self._previous = {s: signal.signal(s, self._first) for s in self.SIGNALS}
 
@@ -250,10 +258,12 @@ class _StopRequests:
     def _second(self, signum, frame):
         self._exit(signum, "stopped at once: the last saved checkpoint is kept")
 
-    @staticmethod
-    def _exit(signum, message):
+    def _exit(self, signum, message):
         print(message, file=sys.stderr, flush=True)
-        os._exit(128 + signum)
+        if self.exit_at_once:
+            os._exit(128 + signum)
+        self.restore()
+        raise KeyboardInterrupt
 
     def restore(self):
         for s, handler in self._previous.items():

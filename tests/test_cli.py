@@ -30,6 +30,17 @@ def test_help_documents_every_flag():
         assert f"--{name}" in proc.stdout
     assert "--resume" in proc.stdout and "--seed" in proc.stdout
     assert "Boltzmann softmax temperature" in proc.stdout  # field docstrings are the help text
+    titles = [title for title, _ in cli.HELP_GROUPS]
+    positions = [proc.stdout.index(f"\n{title}:\n") for title in titles]
+    assert positions == sorted(positions)  # every group, in order
+    body = proc.stdout[proc.stdout.index("\noptions:\n"):]  # past the usage line
+    assert body.index("\nnetworks:\n") < body.index("--num_quantiles INT") < \
+        body.index("\noptimisation and replay:\n")
+    assert "--actor_lr FLOAT" in proc.stdout and "--act_with {target,online}" in proc.stdout
+    assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
+    assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
+    assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
+    assert "(default 1.0; preset)" in " ".join(proc.stdout.split())  # eta: the presets set it
 
 
 def test_tiny_run_writes_config_logs_checkpoints_and_summary(tmp_path):

@@ -36,3 +36,14 @@ def test_a_missing_preset_of_a_preset_env_is_an_error(tmp_path, monkeypatch):
         config_lib.make_config({"env": "halfcheetah"})
     # an env with no preset of its own runs with the defaults
     assert config_lib.make_config({"env": "hopper"}).eta == config_lib.KDACConfig.eta
+
+
+def test_extras_name_what_the_readme_tells_users_to_install():
+    import tomllib
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    extras = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    readme = (root / "README.md").read_text()
+    assert any(dep.startswith("tensorboard>=") for dep in extras["viz"])  # the viewer, not only tensorboardX
+    for extra in ("viz", "gym"):
+        assert f'".[{extra}]"' in readme

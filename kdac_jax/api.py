@@ -1,0 +1,69 @@
+"""The Python API: train, resume and load a policy from Python, writing the same run directory as
+`python train.py` (config.yaml included, so a run started here resumes from the CLI and back).
+
+    import kdac_jax
+    summary = kdac_jax.train({"env": "point_mass", "total_steps": 4000}, run_dir="runs/pm")
+    summary = kdac_jax.train({"total_steps": 8000}, run_dir="runs/pm", resume=True)  # extend it
+    policy, config = kdac_jax.load_policy("runs/pm")
+"""
+
+import dataclasses
+import json
+import pathlib
+
+from kdac_jax import config as config_lib
+
+
+def make_config(overrides: dict | None = None, config_file=None) -> config_lib.KDACConfig:
+    """A validated config: the paper's defaults < the env's preset < `config_file` < `overrides`."""
+    return config_lib.make_config(overrides, config_file)
+
+
+def train(config=None, run_dir=None, resume: bool = False, progress: bool = True,
+          progress_fn=None) -> dict:
+    """Trains (or resumes) a run as `python train.py` does and returns its summary.
+
+    Args:
+      config: a `KDACConfig`, or a dict of config fields over the defaults and the env's preset
+        (with `resume`, a dict of the overrides a `--resume` accepts); None for the defaults.
+      run_dir: the run's directory; None names one under `config.output_dir` as the CLI does.
+      resume: continue the run in `run_dir` (a finished run returns its summary unchanged unless
+        `total_steps` grows).
+      progress: a progress bar on a terminal, else one line per chunk on stderr.
+      progress_fn: called with each log record (a dict with `env_steps`, `training/...`,
+        `eval/...`) as it is written.
+    Raises `config.ConfigError`, `run_dir.RunDirError` or `checkpoint.CheckpointError` for bad
+    input, before anything is compiled or written; `runner.NonFiniteError` when training diverges.
+    """
+    from kdac_jax import envs, runner, sharding  # heavy (jax, brax): imported on first use
+    from kdac_jax import run_dir as run_dir_lib
+
+    if resume:
+        if run_dir is None:
+            raise config_lib.ConfigError("resume=True needs the run_dir to resume")
+        if isinstance(config, config_lib.KDACConfig):
+            raise config_lib.ConfigError("resume=True takes a dict of overrides, not a KDACConfig")
+        config = runner.resume_config(run_dir, dict(config or {}))
+        sharding.resolve_num_devices(config)
+        if runner.finished_at(run_dir, config) is not None:
+            summary = pathlib.Path(run_dir) / "summary.json"
+            if summary.is_file():
+                return json.loads(summary.read_text())
+        return runner.train(config, run_dir, resume=True, progress=progress, on_record=progress_fn)
+    if not isinstance(config, config_lib.KDACConfig):
+        config = config_lib.make_config(dict(config or {}))
+    if run_dir is not None:
+        run_dir = pathlib.Path(run_dir)
+        config = dataclasses.replace(config, output_dir=str(run_dir.parent), run_name=run_dir.name)
+    envs.check_env_name(config.env)
+    sharding.resolve_num_devices(config)
+    run_dir = run_dir_lib.new_run_dir(config)
+    return runner.train(config, run_dir, progress=progress, on_record=progress_fn)
+
+
+def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
+    """A jitted deterministic policy `obs -> action` from a run's checkpoint (the newest unless
+    `step`), and the run's config; see `kdac_jax.checkpoint.load_policy`."""
+    from kdac_jax import checkpoint
+
+    return checkpoint.load_policy(run_dir, step, seed_index)
