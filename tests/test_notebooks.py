@@ -82,3 +82,12 @@ def test_notebook_restores_evaluates_and_renders_a_gym_run(tmp_path, monkeypatch
 
     frames = imageio.mimread(tmp_path / "out" / "rollout.gif")
     assert len(frames) > 1 and frames[0].shape[:2] == (400, 600)
+
+
+def test_notebook_refuses_a_mistyped_run_dir_and_creates_nothing(tmp_path, monkeypatch):
+    from nbclient.exceptions import CellExecutionError
+
+    wrong, out = tmp_path / "runs" / "typo", tmp_path / "out"
+    with pytest.raises(CellExecutionError, match="holds no run"):
+        execute(NOTEBOOKS[0], wrong, out, monkeypatch)
+    assert not wrong.exists() and not out.exists()

@@ -139,6 +139,22 @@ def test_signal_while_compiling_exits_cleanly_and_the_dir_starts_again(tmp_path)
     assert json.loads((tmp_path / "c" / "summary.json").read_text())["env_steps"] == 1132
 
 
+def test_second_signal_stops_at_once_and_leaves_a_resumable_run(tmp_path):
+    proc = start(*LONG, "--output_dir", str(tmp_path), "--run_name", "t")
+    wait_for_records(tmp_path / "t", 2, proc)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.05)  # in the current chunk, or in the checkpoint save after it
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and ("stopped at once" in err or "interrupted: saved" in err)
+    step = checkpoint.latest_step(tmp_path / "t") or 0  # none if the save itself was cut
+    resumed = train("--resume", str(tmp_path / "t"), "--total_steps", str(step + 400))
+    assert resumed.returncode == 0, resumed.stderr
+    steps = [r["env_steps"] for r in read_metrics(tmp_path / "t")]
+    assert steps == sorted(set(steps)) and steps[-1] == step + 400
+
+
 @pytest.mark.parametrize("after_s", [0.3, 1.0, 2.0])
 def test_signal_while_starting_up_exits_cleanly(tmp_path, after_s):
     """Imports (jaxlib, numpy, mujoco) and config: a KeyboardInterrupt raised inside a C
@@ -149,6 +165,19 @@ def test_signal_while_starting_up_exits_cleanly(tmp_path, after_s):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == cli.EXIT_INTERRUPTED, err
     assert "interrupted" in err and "Traceback" not in err
+
+
+def test_ctrl_c_while_the_default_ant_run_compiles_exits_130(tmp_path):
+    """The paper-sized ant run (its compile takes minutes on a CPU) once ended in SIGSEGV here."""
+    proc = start("--env", "ant", "--output_dir", str(tmp_path), "--run_name", "a", "--no_progress")
+    deadline = time.time() + 120
+    while not (tmp_path / "a" / "config.yaml").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert "interrupted before training started" in err and "Traceback" not in err
 
 
 def test_a_run_dir_is_owned_by_one_process(tmp_path):
