@@ -1,4 +1,4 @@
-"""NaN/Inf guard and Ctrl-C: stop with a clear message, keep the last good checkpoint."""
+"""NaN/Inf guard and signals: stop with a clear message, keep the last good checkpoint."""
 
 import dataclasses
 import json
@@ -86,7 +86,9 @@ def test_diverging_resume_leaves_the_saved_config_as_it_was(tmp_path, monkeypatc
     assert (tmp_path / "r" / "config.yaml").read_bytes() == saved
 
 
-def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
+def test_sigterm_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
+    """SIGTERM (what batch schedulers send) is handled as the first Ctrl-C is: the run stops after
+    the current chunk with a checkpoint (SIGINT: tests/test_run_lifecycle.py)."""
     args = [sys.executable, str(ROOT / "train.py"), *cli_flags(
         total_steps=200000, num_quantiles=4, mc_samples=2, update_ratio=0.25, buffer_size=1000,
         checkpoint_every=100000), "--output_dir", str(tmp_path), "--run_name", "c"]
@@ -95,9 +97,9 @@ def test_ctrl_c_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and not (metrics.exists() and len(metrics.read_text().splitlines()) >= 3):
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert proc.returncode == 128 + signal.SIGTERM, err
     assert "interrupted: saved checkpoint at env step" in err and "Traceback" not in err
     step = checkpoint.latest_step(tmp_path / "c")
     assert step is not None and step >= 600

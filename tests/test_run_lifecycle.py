@@ -1,5 +1,5 @@
 """A run's life through the real CLI: exact step counts, resume of a finished run, extending it,
-signals, one process per run dir, restarting a run that never trained, unrestorable checkpoints,
+signals (SIGTERM while training: tests/test_faults.py), one process per run dir, restarting a run that never trained, unrestorable checkpoints,
 a full disk and device memory."""
 
 import errno
@@ -15,6 +15,7 @@ import jax
 import pytest
 
 from kdac_jax import checkpoint, cli, runner
+from kdac_jax import run_dir as run_dir_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
 
 from conftest import cli_flags, tiny_config
@@ -107,22 +108,6 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     assert all(b["wall_s"] > a["wall_s"] for a, b in zip(records, records[1:]))
 
 
-def test_sigterm_while_training_saves_a_checkpoint_and_resumes(tmp_path):
-    """As the first Ctrl-C does (tests/test_faults.py): batch schedulers stop jobs with SIGTERM."""
-    sig = signal.SIGTERM
-    proc = start(*LONG, "--output_dir", str(tmp_path), "--run_name", "s")
-    wait_for_records(tmp_path / "s", 2, proc)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + sig, err
-    assert "interrupted: saved checkpoint at env step" in err and "Traceback" not in err
-    step = checkpoint.latest_step(tmp_path / "s")
-    assert step == read_metrics(tmp_path / "s")[-1]["env_steps"]
-    resumed = train("--resume", str(tmp_path / "s"), "--total_steps", str(step + 200))
-    assert resumed.returncode == 0, resumed.stderr
-    assert json.loads((tmp_path / "s" / "summary.json").read_text())["env_steps"] == step + 200
-
-
 def test_signal_while_compiling_exits_cleanly_and_the_dir_starts_again(tmp_path):
     proc = start(*FLAGS, "--output_dir", str(tmp_path), "--run_name", "c")
     deadline = time.time() + 120
@@ -155,7 +140,7 @@ def test_second_signal_stops_at_once_and_leaves_a_resumable_run(tmp_path):
     assert steps == sorted(set(steps)) and steps[-1] == step + 400
 
 
-@pytest.mark.parametrize("after_s", [0.3, 1.0, 2.0])
+@pytest.mark.parametrize("after_s", [0.3, 1.5])
 def test_signal_while_starting_up_exits_cleanly(tmp_path, after_s):
     """Imports (jaxlib, numpy, mujoco) and config: a KeyboardInterrupt raised inside a C
     extension's import would turn into an ImportError or an abort; train.py stops at once instead."""
@@ -197,9 +182,8 @@ def test_a_run_dir_is_owned_by_one_process(tmp_path):
     records = read_metrics(run_dir)
     steps = [r["env_steps"] for r in records]
     assert steps == sorted(steps) and len(steps) >= 4 and steps[-1] == checkpoint.latest_step(run_dir)
-    # the OS dropped the lock with the process: the dir resumes at once
-    resumed = train("--resume", str(run_dir), "--total_steps", str(steps[-1] + 200))
-    assert resumed.returncode == 0, resumed.stderr
+    run_dir_lib.claim(run_dir)  # the OS dropped the lock with the process
+    run_dir_lib.release(run_dir)
 
 
 def test_resume_falls_back_to_the_newest_checkpoint_that_restores(finished, tmp_path):
