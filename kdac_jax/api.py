@@ -19,6 +19,27 @@ def make_config(overrides: dict | None = None, config_file=None) -> config_lib.K
     return config_lib.make_config(overrides, config_file)
 
 
+def start_run(config: config_lib.KDACConfig):
+    """Checks what a new run needs before any compile (the env exists, the devices do) and makes
+    its run directory; returns it. Shared by `train` and `python train.py`."""
+    from kdac_jax import envs, sharding  # heavy (jax, brax): imported on first use
+    from kdac_jax import run_dir as run_dir_lib
+
+    envs.check_env_name(config.env)
+    sharding.resolve_num_devices(config)
+    return run_dir_lib.new_run_dir(config)
+
+
+def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
+    """The config a resume of `run_dir` with `overrides` trains, checked before any compile."""
+    from kdac_jax import run_dir as run_dir_lib
+    from kdac_jax import sharding
+
+    config = run_dir_lib.resume_config(run_dir, overrides)
+    sharding.resolve_num_devices(config)
+    return config
+
+
 def train(config=None, run_dir=None, resume: bool = False, progress: bool = True,
           progress_fn=None) -> dict:
     """Trains (or resumes) a run as `python train.py` does and returns its summary.
@@ -35,16 +56,14 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     Raises `config.ConfigError`, `run_dir.RunDirError` or `checkpoint.CheckpointError` for bad
     input, before anything is compiled or written; `runner.NonFiniteError` when training diverges.
     """
-    from kdac_jax import envs, runner, sharding  # heavy (jax, brax): imported on first use
-    from kdac_jax import run_dir as run_dir_lib
+    from kdac_jax import runner  # heavy (jax, brax): imported on first use
 
     if resume:
         if run_dir is None:
             raise config_lib.ConfigError("resume=True needs the run_dir to resume")
         if isinstance(config, config_lib.KDACConfig):
             raise config_lib.ConfigError("resume=True takes a dict of overrides, not a KDACConfig")
-        config = runner.resume_config(run_dir, dict(config or {}))
-        sharding.resolve_num_devices(config)
+        config = resume_run(run_dir, dict(config or {}))
         if runner.finished_at(run_dir, config) is not None:
             summary = pathlib.Path(run_dir) / "summary.json"
             if summary.is_file():
@@ -55,9 +74,7 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     if run_dir is not None:
         run_dir = pathlib.Path(run_dir)
         config = dataclasses.replace(config, output_dir=str(run_dir.parent), run_name=run_dir.name)
-    envs.check_env_name(config.env)
-    sharding.resolve_num_devices(config)
-    run_dir = run_dir_lib.new_run_dir(config)
+    run_dir = start_run(config)
     return runner.train(config, run_dir, progress=progress, on_record=progress_fn)
 
 

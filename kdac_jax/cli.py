@@ -3,6 +3,7 @@
 import argparse
 import sys
 
+from kdac_jax import api
 from kdac_jax import config as config_lib
 
 EXIT_BAD_INPUT = 2
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
     import jax
     from absl import logging as absl_logging
 
-    from kdac_jax import checkpoint, envs, runner, sharding  # heavy: after --help and flag errors
+    from kdac_jax import checkpoint, runner  # heavy: after --help and flag errors
 
     absl_logging.set_verbosity(absl_logging.ERROR)  # Orbax's info/warning chatter
 
@@ -84,9 +85,7 @@ def main(argv=None) -> int:
                 return 0
         else:
             config = config_lib.make_config(overrides, args.config)
-            envs.check_env_name(config.env)
-            sharding.resolve_num_devices(config)
-            run_dir = runner.new_run_dir(config)
+            run_dir = api.start_run(config)
     except (config_lib.ConfigError, checkpoint.CheckpointError, runner.RunDirError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -126,8 +125,6 @@ def _bad_start(message: str, run_dir, args) -> int:
 
 
 def _resume_config(args, overrides: dict):
-    from kdac_jax import runner, sharding  # heavy, as in main
-
     if not args.resume:
         raise config_lib.ConfigError("--resume needs a run directory (got an empty one)")
     if args.config:
@@ -136,6 +133,4 @@ def _resume_config(args, overrides: dict):
     if moved:
         raise config_lib.ConfigError(f"{' and '.join(moved)} cannot be combined with --resume: "
                                      "a resumed run stays in its run directory")
-    config = runner.resume_config(args.resume, overrides)
-    sharding.resolve_num_devices(config)
-    return config
+    return api.resume_run(args.resume, overrides)

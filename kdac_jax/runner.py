@@ -134,10 +134,9 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
         compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in sorted(set(lengths))}
         evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, _eval_key(config, 0))
         warmed = None if resume else pool.submit(trainer.warmup, carry)
-        for future in (*compiling.values(), evaluate_compiled, warmed):
-            if future is not None:  # waiting here, not in a C call, lets a signal stop the run
-                while not future.done():
-                    concurrent.futures.wait([future], timeout=0.2)
+        pending = [f for f in (*compiling.values(), evaluate_compiled, warmed) if f is not None]
+        while not all(f.done() for f in pending):  # short waits, not one C call: a signal gets in
+            concurrent.futures.wait(pending, timeout=0.2)
         chunks = {n: future.result() for n, future in compiling.items()}
         evaluate = evaluate_compiled.result()
         carry = carry if warmed is None else warmed.result()
