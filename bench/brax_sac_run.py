@@ -33,7 +33,7 @@ def main():
     out.mkdir(parents=True, exist_ok=False)
     seeds = [int(s) for s in args.seeds.split(",")]
     curves = {}
-    for seed in seeds:
+    for seed in seeds:  # one after another; the log is rewritten after each (a cut run keeps them)
         start, curve = time.time(), []
         sac.train(environment=envs.get_environment(args.env, backend="mjx"),
                   num_timesteps=args.total_steps, episode_length=args.episode_length,
@@ -44,14 +44,20 @@ def main():
                   seed=seed, progress_fn=lambda step, m: curve.append(
                       (int(step), float(m["eval/episode_reward"]), time.time() - start)))
         curves[seed] = curve
-    with open(out / "metrics.jsonl", "w") as f:
-        for i, (step, _, _) in enumerate(curves[seeds[0]]):
-            values = [curves[s][i][1] for s in seeds]
-            record = {"env_steps": step, "eval/episode_return": sum(values) / len(values),
-                      **{f"eval/episode_return/seed_{j}": v for j, v in enumerate(values)},
-                      "wall_s": curves[seeds[0]][i][2]}
-            f.write(json.dumps(record) + "\n")
-    print(out / "metrics.jsonl")
+        write_log(out / "metrics.jsonl", curves)
+
+
+def write_log(path, curves: dict) -> None:
+    """One record per evaluation: the mean over the seeds run so far and each seed's return."""
+    seeds = list(curves)
+    lines = []
+    for i, (step, _, _) in enumerate(curves[seeds[0]]):
+        values = [curves[s][i][1] for s in seeds]
+        lines.append(json.dumps({"env_steps": step, "eval/episode_return": sum(values) / len(values),
+                                 **{f"eval/episode_return/seed_{j}": v for j, v in enumerate(values)},
+                                 "wall_s": curves[seeds[0]][i][2]}) + "\n")
+    path.with_suffix(".tmp").write_text("".join(lines))
+    path.with_suffix(".tmp").replace(path)
 
 
 if __name__ == "__main__":
