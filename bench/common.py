@@ -74,3 +74,21 @@ def shim_device_put_replicated():
     def device_put_replicated(x, devices):
         return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices))), x)
     jax.device_put_replicated = device_put_replicated
+
+
+def add_set_argument(parser, help: str) -> None:
+    """`--set FIELD=VALUE ...`: config fields over a script's own settings."""
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help=help)
+
+
+def set_overrides(items: list[str]) -> dict:
+    """The `--set` items as typed config overrides (YAML values, as train.py's flags)."""
+    from kdac_jax.config import ConfigError, parse_value
+
+    overrides = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r} must look like FIELD=VALUE")
+        overrides[name] = parse_value(name, text)
+    return overrides

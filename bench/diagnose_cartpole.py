@@ -14,7 +14,8 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from kdac_jax.config import make_config, parse_value  # noqa: E402
+from common import add_set_argument, set_overrides  # noqa: E402
+from kdac_jax.config import make_config  # noqa: E402
 from kdac_jax.trainer import initial_key, make_train  # noqa: E402
 
 CARTPOLE = dict(env="cartpole", num_envs=8, total_steps=10_000, warmup_steps=1000, batch_size=64,
@@ -26,11 +27,10 @@ CARTPOLE = dict(env="cartpole", num_envs=8, total_steps=10_000, warmup_steps=100
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, default=6)
-    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
+    add_set_argument(parser, "config fields over the cartpole settings")
     args = parser.parse_args()
-    fields = dict(item.split("=", 1) for item in args.set)
-    overrides = {**CARTPOLE, "num_seeds": args.seeds,
-                 **{k: parse_value(k, v) for k, v in fields.items()}}
+    fields = set_overrides(args.set)
+    overrides = {**CARTPOLE, "num_seeds": args.seeds, **fields}
     if "buffer_size" not in fields:  # the whole run fits, as in the runs of docs/RESULTS.md
         overrides["buffer_size"] = overrides["total_steps"]
     config = make_config(overrides)

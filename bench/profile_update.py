@@ -17,8 +17,8 @@ import time
 
 import jax
 
-from common import block, timed_compile, write_results
-from kdac_jax.config import make_config, parse_value
+from common import add_set_argument, block, set_overrides, timed_compile, write_results
+from kdac_jax.config import make_config
 from kdac_jax.trainer import make_train
 
 
@@ -86,16 +86,14 @@ def main():
     parser.add_argument("--profiled_chunks", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--label", default="", help="names this variant in the results")
-    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                        help="further config fields, e.g. num_quantiles=8 (paper sizes otherwise)")
+    add_set_argument(parser, "further config fields, e.g. num_quantiles=8 (paper sizes otherwise)")
     parser.add_argument("--trace_dir", default=None, help="where the raw trace goes (a temp dir if unset)")
     parser.add_argument("--out", default="bench/results/profile_update.json")
     args = parser.parse_args()
-    fields = dict(item.split("=", 1) for item in args.set)
     config = make_config(dict(env=args.env, num_envs=args.num_envs, total_steps=100_000_000,
                               update_ratio=args.updates_per_env_step / args.num_envs,
                               log_every=args.chunk_env_steps * args.num_envs,
-                              **{name: parse_value(name, text) for name, text in fields.items()}))
+                              **set_overrides(args.set)))
     setup, t = {}, time.perf_counter()
     trainer = make_train(config)
     setup["make_train_s"] = time.perf_counter() - t

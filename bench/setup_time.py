@@ -11,8 +11,8 @@ import time
 
 import jax
 
-from common import write_results
-from kdac_jax.config import make_config, parse_value
+from common import add_set_argument, set_overrides, write_results
+from kdac_jax.config import make_config
 from kdac_jax.trainer import abstract_like, initial_key, make_train
 
 
@@ -27,13 +27,11 @@ def main():
     parser.add_argument("--mode", choices=("seq", "par"), required=True)
     parser.add_argument("--env", default="ant")
     parser.add_argument("--num_envs", type=int, default=64)
-    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                        help="further config fields (paper settings otherwise)")
+    add_set_argument(parser, "further config fields (paper settings otherwise)")
     parser.add_argument("--out", default="bench/results/setup_time.json")
     args = parser.parse_args()
-    fields = dict(item.split("=", 1) for item in args.set)
     config = make_config(dict(env=args.env, num_envs=args.num_envs,
-                              **{name: parse_value(name, text) for name, text in fields.items()}))
+                              **set_overrides(args.set)))
     t = time.perf_counter()
     trainer = make_train(config)
     make_train_s = time.perf_counter() - t

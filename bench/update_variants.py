@@ -17,7 +17,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from common import timed_compile, write_results
+from common import add_set_argument, set_overrides, timed_compile, write_results
 from profile_update import kernel_summary
 from kdac_jax import learner as learner_lib
 from kdac_jax.config import make_config
@@ -76,13 +76,10 @@ def main():
     parser.add_argument("--updates", type=int, default=500, help="updates per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--base", default=None, help="an earlier learner.py to compare with")
-    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                        help="config fields (paper settings otherwise), e.g. num_quantiles=8")
+    add_set_argument(parser, "config fields (paper settings otherwise), e.g. num_quantiles=8")
     parser.add_argument("--out", default="bench/results/update_variants.json")
     args = parser.parse_args()
-    from kdac_jax.config import parse_value
-    fields = dict(item.split("=", 1) for item in args.set)
-    config = make_config({"env": "ant", **{k: parse_value(k, v) for k, v in fields.items()}})
+    config = make_config({"env": "ant", **set_overrides(args.set)})
     batches = random_batches(jax.random.PRNGKey(2), args.updates, config.batch_size,
                              args.obs_size, args.action_size)
     num_clipped = jnp.int32(int(config.k_start * config.num_quantiles))

@@ -8,6 +8,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from kdac_jax import losses, replay_buffer
@@ -27,6 +28,32 @@ class TrainingCarry:
     env_steps: jax.Array
 
 
+@struct.dataclass
+class Hyperparams:
+    """The settings the agents of one program may differ in (`KDACConfig.sweep`): float32 values
+    passed into the compiled program, so one program serves every agent. Scalars for one agent,
+    [M] arrays along the agent axis for M agents."""
+
+    k_start: jax.Array
+    k_end: jax.Array
+    eta: jax.Array
+
+
+def member_hyperparams(config) -> Hyperparams:
+    """Each agent's k_start, k_end and eta (agent m of `config.member_configs()`), float32 on the
+    host: as constants of the compiled program they cost nothing per step. The single run and a
+    sweep's agent compute eq. 23 from the same float32 values, so they clip the same K."""
+    members = config.member_configs()
+    values = {name: np.array([getattr(m, name) for m in members], np.float32)
+              for name in ("k_start", "k_end", "eta")}
+    return Hyperparams(**{k: v if len(members) > 1 else v[0] for k, v in values.items()})
+
+
+def ignore_trace(name: str) -> None:
+    """The default `on_trace` of `make_train`: nothing. Tests pass a counter to assert that a run
+    compiles each function once (no recompilation)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Trainer:
     """Pure jitted functions of one run shape (see `make_train`)."""
@@ -39,7 +66,6 @@ class Trainer:
     compile_evaluate: Callable
     learner: Learner
     venv: VectorEnv
-    trace_counts: dict
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,8 +80,10 @@ class LearningSteps:
     (both return the carry's next key rather than the carry: on the host path a jitted function
     that returned the undonated carry would copy the whole replay buffer every env step);
     - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
-    - `learn(carry, update_key) -> (carry, metrics)`: `updates_per_env_step` gradient steps on
-      batches from the buffer, at the K of eq. 23 for the carry's step count.
+    - `learn(carry, update_key, hparams) -> (carry, metrics)`: `updates_per_env_step` gradient
+      steps on batches from the buffer, at the K of eq. 23 for the carry's step count;
+    - `clipped_at(env_steps, hparams) -> K` (eq. 23).
+    `hparams` is one agent's `Hyperparams` (scalars).
     """
 
     init: Callable
@@ -69,9 +97,9 @@ class LearningSteps:
 def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
     action_size = learner.action_size
 
-    def clipped_at(env_steps):
+    def clipped_at(env_steps, hparams: Hyperparams):
         return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
-                                            config.k_start, config.k_end, config.k_decay)
+                                            hparams.k_start, hparams.k_end, config.k_decay)
 
     def init(key, learner_key, env_state) -> TrainingCarry:
         return TrainingCarry(
@@ -99,13 +127,13 @@ def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
         return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
                              env_steps=carry.env_steps + config.num_envs)
 
-    def sgd_step(train_state, batch, key, num_clipped):
+    def sgd_step(train_state, batch, key, num_clipped, eta):
         if mesh is not None:  # each device computes the loss of its part of the batch
             batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
-        return learner.update(train_state, batch, key, num_clipped)
+        return learner.update(train_state, batch, key, num_clipped, eta)
 
-    def learn(carry: TrainingCarry, update_key):
-        num_clipped = clipped_at(carry.env_steps)
+    def learn(carry: TrainingCarry, update_key, hparams: Hyperparams):
+        num_clipped = clipped_at(carry.env_steps, hparams)
         sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(
             jax.random.split(update_key, config.updates_per_env_step)), 1, 0)
         # All of this env step's batches are drawn up front (the buffer does not change between
@@ -114,7 +142,8 @@ def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
             batches = jax.vmap(lambda k: replay_buffer.sample(carry.buffer, k, config.batch_size))(
                 sample_keys)
         train_state, metrics = jax.lax.scan(
-            lambda ts, xs: sgd_step(ts, *xs, num_clipped), carry.train_state, (batches, update_keys))
+            lambda ts, xs: sgd_step(ts, *xs, num_clipped, hparams.eta), carry.train_state,
+            (batches, update_keys))
         metrics = jax.tree.map(jnp.mean, metrics)
         metrics["num_clipped"] = num_clipped
         return carry.replace(train_state=train_state), metrics
@@ -149,11 +178,20 @@ def abstract_like(tree):
 
 
 def initial_key(config) -> jax.Array:
-    """The key `Trainer.init` takes: PRNGKey(seed), or with S seeds the stack of PRNGKey(seed + i),
-    so that seed i of a multi-seed run is the single-seed run with seed + i."""
-    if config.num_seeds == 1:
-        return jax.random.PRNGKey(config.seed)
-    return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.num_seeds)])
+    """The key `Trainer.init` takes: PRNGKey(seed), or with M agents the stack of each agent's
+    PRNGKey(seed + i), i its seed index, so that agent m is the single run of
+    `config.member_configs()[m]` (seed i of a multi-seed run is the single run with seed + i)."""
+    keys = [jax.random.PRNGKey(member.seed) for member in config.member_configs()]
+    return keys[0] if len(keys) == 1 else jnp.stack(keys)
+
+
+def eval_key(config, env_steps: int) -> jax.Array:
+    """The key of the run's evaluation at `env_steps` (stacked per agent, as `initial_key`): a
+    function of the step alone, so a resumed run evaluates as an uninterrupted one, and
+    `python -m kdac_jax.evaluate` can repeat a logged evaluation."""
+    keys = [jax.random.fold_in(jax.random.PRNGKey(member.seed + 7919), env_steps)
+            for member in config.member_configs()]
+    return keys[0] if len(keys) == 1 else jnp.stack(keys)
 
 
 def _all_finite(tree) -> jax.Array:

@@ -80,7 +80,14 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
 
 def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     """A jitted deterministic policy `obs -> action` from a run's checkpoint (the newest unless
-    `step`), and the run's config; see `kdac_jax.checkpoint.load_policy`."""
+    `step`), and the run's config; see `kdac_jax.checkpoint.load_policy`. A sweep's setting
+    folder (<run dir>/sweep/<setting>) loads that setting's agent from the sweep's checkpoint."""
     from kdac_jax import checkpoint
+    from kdac_jax import run_dir as run_dir_lib
 
-    return checkpoint.load_policy(run_dir, step, seed_index)
+    part = run_dir_lib.setting_of(run_dir)
+    if part is None:
+        return checkpoint.load_policy(run_dir, step, seed_index)
+    policy, config = checkpoint.load_policy(part["sweep_run_dir"], step, seed_index,
+                                            setting=pathlib.Path(run_dir).name)
+    return policy, config.setting_config(part["setting"])

@@ -16,7 +16,7 @@ from absl import logging as absl_logging
 from kdac_jax import config as config_lib
 
 # Fields that define what the saved state means: a resume must not change them.
-STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "num_seeds", "actor_hidden",
+STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "num_seeds", "sweep", "actor_hidden",
                 "critic_hidden", "num_quantiles", "actor_layer_norm", "critic_layer_norm",
                 "buffer_size", "checkpoint_buffer")
 
@@ -81,7 +81,7 @@ def latest_step(run_dir) -> int | None:
 
 def load_config(run_dir, step: int | None = None) -> config_lib.KDACConfig:
     """The config saved with a checkpoint (the latest unless `step` is given)."""
-    step = _require_step(run_dir, step)
+    step = require_step(run_dir, step)
     manager = _manager(run_dir, read_only=True)
     try:
         saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
@@ -106,7 +106,7 @@ def restore(run_dir, template_carry, config, step: int | None = None):
     Parts the checkpoint does not hold (the buffer, if not saved; zero-size arrays) come from the
     template.
     """
-    step = _require_step(run_dir, step)
+    step = require_step(run_dir, step)
     tree = _saved_tree(template_carry, config.checkpoint_buffer)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
     manager = _manager(run_dir, read_only=True)
@@ -124,7 +124,7 @@ def restore_newest(run_dir, template_carry, config):
     """Restores the newest checkpoint that restores; returns (carry, step, skipped), where
     `skipped` lists (step, reason) of the newer ones that could not be restored. CheckpointError
     when none can."""
-    _require_step(run_dir, None)
+    require_step(run_dir, None)
     manager = _manager(run_dir, read_only=True)
     try:
         steps = sorted(manager.all_steps(), reverse=True)
@@ -150,7 +150,8 @@ def _quiet_absl():
         absl_logging.set_verbosity(level)
 
 
-def _require_step(run_dir, step):
+def require_step(run_dir, step: int | None) -> int:
+    """`step`, or the newest complete checkpoint's; CheckpointError where there is none."""
     if not pathlib.Path(run_dir).is_dir():
         raise CheckpointError(f"run directory {str(run_dir)!r} does not exist")
     available = latest_step(run_dir)
@@ -159,9 +160,24 @@ def _require_step(run_dir, step):
     return available if step is None else step
 
 
-def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
+def restore_part(run_dir, step: int, template: dict) -> dict:
+    """The parts of the carry saved at `step` that `template` names (nested dicts of arrays or
+    shapes, e.g. {"train_state": {"actor_params": ...}}): nothing else is read."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+    manager = _manager(run_dir, read_only=True)
+    try:
+        return manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+            item=abstract, partial_restore=True)))["state"]
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
+    finally:
+        manager.close()
+
+
+def load_policy(run_dir, step: int | None = None, seed_index: int = 0, setting: str | None = None):
     """A jitted deterministic policy `obs -> action` from a run's checkpoint (latest by default);
-    for a multi-seed run, the agent `seed_index`.
+    for a multi-seed run, the agent `seed_index`; for a sweep, seed `seed_index` of the setting
+    labelled `setting` (its folder name under sweep/).
 
     Restores only the actor parameters: no optimiser, replay buffer or environment is built.
     Returns (policy, config).
@@ -170,25 +186,30 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     from kdac_jax.networks import Actor
 
     config = load_config(run_dir, step)
-    step = _require_step(run_dir, step)
+    step = require_step(run_dir, step)
     obs_size, action_size = env_sizes(config)
     actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
     template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))
     if not 0 <= seed_index < config.num_seeds:
         raise CheckpointError(f"seed_index={seed_index} is invalid: the run has "
                               f"{config.num_seeds} seed(s) (0 to {config.num_seeds - 1})")
-    if config.num_seeds > 1:
-        template = jax.tree.map(lambda x: jnp.zeros((config.num_seeds, *x.shape), x.dtype), template)
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    manager = _manager(run_dir, read_only=True)
-    try:
-        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
-            item={"train_state": {"actor_params": abstract}}, partial_restore=True)))["state"]
-    except Exception as err:
-        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
-    finally:
-        manager.close()
-    params = restored["train_state"]["actor_params"]
-    if config.num_seeds > 1:
-        params = jax.tree.map(lambda x: x[seed_index], params)
+    agent = _agent_index(config, seed_index, setting)
+    if config.num_members > 1:
+        template = jax.tree.map(lambda x: jnp.zeros((config.num_members, *x.shape), x.dtype), template)
+    params = restore_part(run_dir, step, {"train_state": {"actor_params": template}})[
+        "train_state"]["actor_params"]
+    if config.num_members > 1:
+        params = jax.tree.map(lambda x: x[agent], params)
     return jax.jit(lambda obs: actor.apply(params, obs)), config
+
+
+def _agent_index(config, seed_index: int, setting: str | None) -> int:
+    labels = [config_lib.setting_label(s) for s in config.sweep_settings()]
+    if not config.sweep.strip():
+        if setting is not None:
+            raise CheckpointError(f"setting={setting!r} is invalid: the run is not a sweep")
+        return seed_index
+    if setting not in labels:
+        raise CheckpointError(f"setting={setting!r} is invalid: the sweep's settings are "
+                              f"{', '.join(labels)} (or load from its folder sweep/<setting>)")
+    return labels.index(setting) * config.num_seeds + seed_index

@@ -17,7 +17,7 @@ HELP_GROUPS = (("environment", "env"), ("devices and seeds", "num_devices"),
                ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
                ("logging, evaluation, checkpoints", "log_every"))
 CHOICES = {"backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
-           "act_with": "{target,online}"}
+           "act_with": "{target,online}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 
 
 def _metavar(name: str, default) -> str:
@@ -99,8 +99,9 @@ def main(argv=None) -> int:
     except jax.errors.JaxRuntimeError as err:
         if "RESOURCE_EXHAUSTED" not in str(err):
             raise
+        agents = f"sweep agents={config.num_members}, " if config.sweep else ""
         return _bad_start(f"error: out of memory for this run (num_envs={config.num_envs}, "
-                          f"num_seeds={config.num_seeds}, buffer_size={config.buffer_size:,}, "
+                          f"num_seeds={config.num_seeds}, {agents}buffer_size={config.buffer_size:,}, "
                           f"batch_size={config.batch_size}): {str(err).splitlines()[0]}",
                           run_dir, args)
     except runner.NonFiniteError as err:

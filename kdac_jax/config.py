@@ -18,6 +18,10 @@ PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gy
 
 
 INT32_MAX = 2**31 - 1
+HOST_ENV_PREFIX = "gym:"
+"""Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
+SWEEPABLE = ("k_start", "k_end", "eta")
+"""Fields a sweep may vary: traced values of the compiled program, so its agents can differ in them."""
 
 
 class ConfigError(ValueError):
@@ -60,6 +64,12 @@ class KDACConfig:
     """Local devices to shard environments, replay and each batch across; 0 means all of them."""
     num_seeds: int = 1
     """Independent agents trained side by side (vmapped) in one program; agent i uses seed + i."""
+    sweep: str = ""
+    """Settings that differ between the agents of one program, each crossed with num_seeds seeds:
+    space-separated axes `name=v1,v2`, crossed with each other, or `name/name=v1/v1,v2/v2` for
+    names that change together; names among k_start, k_end, eta. E.g. `k_start/k_end=0.1/0.01,0/0`
+    trains KDAC and its no-clip ablation as one program; each setting logs to
+    <run dir>/sweep/<setting>/ as a num_seeds run would."""
 
     actor_hidden: tuple[int, ...] = (256, 256)
     """Hidden layer widths of the actor MLP."""
@@ -140,6 +150,11 @@ class KDACConfig:
     """Name of this run's directory; empty means `<env>-s<seed>-<timestamp>`."""
 
     @property
+    def host_env(self) -> bool:
+        """Whether `env` is stepped on the host (gymnasium) rather than inside the jitted chunk."""
+        return is_host_env(self.env)
+
+    @property
     def updates_per_env_step(self) -> int:
         """Gradient steps per vectorised environment step."""
         return round(self.update_ratio * self.num_envs)
@@ -164,6 +179,56 @@ class KDACConfig:
     def end_env_steps(self) -> int:
         """Environment steps the run takes in all, warmup included."""
         return (self.warmup_env_steps + self.learning_env_steps) * self.num_envs
+
+    def sweep_settings(self) -> list[dict[str, float]]:
+        """The sweep's settings (field -> value), the axes crossed in order; [{}] without a sweep.
+        Raises ConfigError for a malformed `sweep`."""
+        settings = [{}]
+        seen = set()
+        for axis in self.sweep.split():
+            names_text, sep, values_text = axis.partition("=")
+            names = names_text.split("/")
+            bad = [n for n in names if n not in SWEEPABLE]
+            if not sep or not values_text or bad or not names_text:
+                raise ConfigError(
+                    f"sweep={self.sweep!r} is invalid: axis {axis!r} must look like name=v1,v2 or "
+                    f"name/name=v1/v1,v2/v2 with names among {', '.join(SWEEPABLE)}"
+                    + (f" (unknown {', '.join(repr(n) for n in bad)})" if bad and names_text else ""))
+            repeated = sorted(seen.intersection(names)) or sorted(
+                {n for n in names if names.count(n) > 1})
+            if repeated:
+                raise ConfigError(f"sweep={self.sweep!r} is invalid: {repeated[0]} is swept twice")
+            seen.update(names)
+            points = []
+            for point in values_text.split(","):
+                parts = point.split("/")
+                if len(parts) != len(names):
+                    raise ConfigError(f"sweep={self.sweep!r} is invalid: {point!r} must give "
+                                      f"{len(names)} value(s), one for each of {names_text}")
+                try:
+                    points.append({n: float(v) for n, v in zip(names, parts)})
+                except ValueError:
+                    raise ConfigError(f"sweep={self.sweep!r} is invalid: {point!r} is not "
+                                      "a number (or numbers separated by /)") from None
+            if len({tuple(p.values()) for p in points}) < len(points):
+                raise ConfigError(f"sweep={self.sweep!r} is invalid: axis {names_text} repeats a value")
+            settings = [{**setting, **point} for setting in settings for point in points]
+        return settings
+
+    @property
+    def num_members(self) -> int:
+        """Agents of the program: one per sweep setting and seed (the leading axis of its carry)."""
+        return len(self.sweep_settings()) * self.num_seeds
+
+    def setting_config(self, setting: dict[str, float]) -> "KDACConfig":
+        """The config of one sweep setting alone: what its agents train (with num_seeds seeds)."""
+        return dataclasses.replace(self, sweep="", **setting)
+
+    def member_configs(self) -> list["KDACConfig"]:
+        """One config per agent of the program, setting-major: agent m is seed m % num_seeds of
+        setting m // num_seeds, and trains as the single run of `member_configs()[m]` would."""
+        return [dataclasses.replace(self.setting_config(setting), num_seeds=1, seed=self.seed + i)
+                for setting in self.sweep_settings() for i in range(self.num_seeds)]
 
     def unclipped_from(self) -> float | None:
         """The fraction of the run from which eq. 23 gives K = 0 although k_end > 0, because
@@ -236,7 +301,7 @@ class KDACConfig:
              f"({self.warmup_env_steps * self.num_envs} with num_envs={self.num_envs})")
         need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
              "must be one of mjx, generalized, positional, spring")
-        if self.env.startswith("gym:"):  # host envs: one agent on the default device
+        if self.host_env:  # one agent on the default device
             need(self.num_seeds == 1, "num_seeds", "must be 1 for a gym: environment")
             need(self.num_devices in (0, 1), "num_devices", "must be 0 or 1 for a gym: environment")
         cache = pathlib.Path(self.compilation_cache_dir)
@@ -244,7 +309,33 @@ class KDACConfig:
              "compilation_cache_dir", "must be a directory, or a path where one can be made")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
+        if self.sweep.strip():
+            self._validate_sweep()
         return self
+
+    def _validate_sweep(self) -> None:
+        settings = self.sweep_settings()
+        if self.host_env:
+            raise ConfigError(f"sweep={self.sweep!r} is invalid: must be empty for a gym: environment")
+        if not self.kl_regularization and any("eta" in s for s in settings):
+            raise ConfigError(f"sweep={self.sweep!r} is invalid: eta has no effect with "
+                              "kl_regularization false")
+        for setting in settings:
+            try:
+                self.setting_config(setting).validate()
+            except ConfigError as err:
+                raise ConfigError(f"sweep={self.sweep!r} is invalid: its setting "
+                                  f"{setting_label(setting)} gives {err}") from None
+
+
+def is_host_env(name: str) -> bool:
+    """The env kind of a name, decided here and nowhere else (see HOST_ENV_PREFIX)."""
+    return name.startswith(HOST_ENV_PREFIX)
+
+
+def setting_label(setting: dict[str, float]) -> str:
+    """A sweep setting's name, also its folder: `k_start=0.1_k_end=0.01` ('default' if empty)."""
+    return "_".join(f"{name}={value:g}" for name, value in setting.items()) or "default"
 
 
 def _check_types(config: KDACConfig) -> None:
@@ -317,8 +408,8 @@ def preset_fields() -> set[str]:
 
 def preset_path(env: str) -> pathlib.Path:
     """configs/<env>.yaml; for gym:<Task>-v<k>, configs/gym_<task>.yaml (e.g. gym_halfcheetah)."""
-    if env.startswith("gym:"):
-        return CONFIG_DIR / f"gym_{env[4:].split('-v')[0].lower()}.yaml"
+    if is_host_env(env):
+        return CONFIG_DIR / f"gym_{env[len(HOST_ENV_PREFIX):].split('-v')[0].lower()}.yaml"
     return CONFIG_DIR / f"{env}.yaml"
 
 

@@ -17,8 +17,8 @@ with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as brax_envs
     from brax.envs.base import Env, State
 
-from kdac_jax.config import ConfigError
-from kdac_jax.host_envs import host_env_sizes, is_host_env, make_gym_env
+from kdac_jax.config import ConfigError, is_host_env
+from kdac_jax.host_envs import host_env_sizes, make_gym_env
 from kdac_jax.replay_buffer import Transition
 
 
@@ -133,7 +133,7 @@ def observation_size(env: Env) -> int:
 
 def env_sizes(config) -> tuple[int, int]:
     """(observation size, action size) of the config's env, MJX or `gym:`."""
-    if is_host_env(config.env):
+    if config.host_env:
         return host_env_sizes(config.env)
     env = make_env(config.env, config.backend)
     return observation_size(env), env.action_size

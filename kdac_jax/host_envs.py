@@ -8,15 +8,10 @@ sets `terminated`: reaching the time limit (`episode_length`) truncates and boot
 
 import numpy as np
 
-from kdac_jax.config import ConfigError
+from kdac_jax.config import HOST_ENV_PREFIX, ConfigError
 from kdac_jax.replay_buffer import Transition
 
-PREFIX = "gym:"
 PAPER_TASKS = ("Ant-v5", "HalfCheetah-v5", "Swimmer-v5", "Walker2d-v5", "BipedalWalker-v3")
-
-
-def is_host_env(name: str) -> bool:
-    return name.startswith(PREFIX)
 
 
 def _gymnasium():
@@ -32,10 +27,10 @@ def make_gym_env(name: str, episode_length: int, **kwargs):
     """One gymnasium env by `gym:<id>` name, with `episode_length` as its time limit; `kwargs` go to
     `gymnasium.make` (e.g. render_mode="rgb_array")."""
     gym = _gymnasium()
-    env_id = name[len(PREFIX):]
+    env_id = name[len(HOST_ENV_PREFIX):]
     if env_id not in gym.registry:
         raise ConfigError(f"env={name!r} is not a registered gymnasium environment; the paper's tasks: "
-                          + ", ".join(PREFIX + t for t in PAPER_TASKS))
+                          + ", ".join(HOST_ENV_PREFIX + t for t in PAPER_TASKS))
     try:
         env = gym.make(env_id, max_episode_steps=episode_length, **kwargs)
     except Exception as err:  # a registered id whose package is missing (e.g. box2d) lands here

@@ -15,30 +15,32 @@ from kdac_jax.evaluation import episode_metrics
 from kdac_jax.host_envs import HostVectorEnv
 from kdac_jax.learner import make_learner
 from kdac_jax.replay_buffer import Transition
-from kdac_jax.agent import Trainer, TrainingCarry, chunk_metrics, make_learning_steps
+from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace,
+                            make_learning_steps, member_hyperparams)
 
 EVAL_SEED_OFFSET = 10_000  # evaluation envs draw their resets apart from the training envs'
 
 
-def make_host_train(config) -> Trainer:
+def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     """`make_train` for a `gym:` env: the same Trainer interface (see `kdac_jax.trainer`)."""
     venv = HostVectorEnv(config.env, config.num_envs, config.episode_length, config.seed)
     eval_venv = HostVectorEnv(config.env, config.eval_episodes, config.episode_length,
                               config.seed + EVAL_SEED_OFFSET)
     learner = make_learner(config, venv.obs_size, venv.action_size)
     steps = make_learning_steps(config, learner)
-    trace_counts = {"warmup": 0, "train_chunk": 0, "act": 0, "evaluate": 0}
+    hparams = member_hyperparams(config)  # one agent: a gym: env takes no sweep
 
     def counted(name, fn):
         def traced(*args):
-            trace_counts[name] += 1
+            on_trace(name)
             return fn(*args)
         return traced
 
     random_action = jax.jit(steps.random_action)
     store = jax.jit(steps.store, donate_argnums=0)
     act = jax.jit(counted("act", steps.act))
-    learn = jax.jit(counted("train_chunk", steps.learn), donate_argnums=0)
+    learn = jax.jit(counted("train_chunk", lambda carry, key: steps.learn(carry, key, hparams)),
+                    donate_argnums=0)
     summarize = jax.jit(chunk_metrics)
 
     def act_and_score(actor_params, critic_params, obs, num_clipped):
@@ -53,7 +55,7 @@ def make_host_train(config) -> Trainer:
         return jax.jit(steps.init)(key, learner_key, None)
 
     def warmup(carry: TrainingCarry) -> TrainingCarry:
-        trace_counts["warmup"] += 1
+        on_trace("warmup")
         for _ in range(config.warmup_env_steps):
             key, action = random_action(carry)
             carry = carry.replace(key=key)
@@ -93,7 +95,7 @@ def make_host_train(config) -> Trainer:
     def evaluate(carry: TrainingCarry, key):
         """`eval_episodes` deterministic episodes in parallel, scored as the MJX evaluator does."""
         ts = carry.train_state
-        num_clipped = steps.clipped_at(carry.env_steps)
+        num_clipped = steps.clipped_at(carry.env_steps, hparams)
         obs = eval_venv.reset(int(jax.random.randint(key, (), 0, 2**31 - 1)))
         shape = (config.episode_length, config.eval_episodes)
         rewards, alive_steps, q = np.zeros(shape), np.zeros(shape), np.zeros(shape)
@@ -114,4 +116,4 @@ def make_host_train(config) -> Trainer:
 
     return Trainer(init=init, warmup=warmup, train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate, compile_evaluate=lambda carry, key: evaluate,  # host loop
-                   learner=learner, venv=venv, trace_counts=trace_counts)
+                   learner=learner, venv=venv)

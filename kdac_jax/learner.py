@@ -65,7 +65,8 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         q = critic.apply(params, obs[:, None].astype(dtype), actions.astype(dtype))
         return q.astype(jnp.float32)
 
-    def bellman_target(target_actor_params, target_critic_params, batch: Transition, key):
+    def bellman_target(target_actor_params, target_critic_params, batch: Transition, key,
+                       eta=config.eta):
         discount = config.discount * (1.0 - batch.terminated)
         next_action = actor.apply(target_actor_params, batch.next_obs)
         if not config.kl_regularization:
@@ -83,12 +84,13 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         q_s, q_next = jnp.split(critic_at_samples(
             params, jnp.concatenate([batch.obs, batch.next_obs]),
             jnp.concatenate([anchors(batch.action, key_s), anchors(next_action, key_next)])), 2)
-        return losses.kl_regularized_target(q_s, q_next, batch.reward, discount, config.eta)
+        return losses.kl_regularized_target(q_s, q_next, batch.reward, discount, eta)
 
-    def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped):
+    def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped,
+                    eta=config.eta):
         with jax.named_scope("bellman_target"):
             target = jax.lax.stop_gradient(
-                bellman_target(target_actor_params, target_critic_params, batch, key))
+                bellman_target(target_actor_params, target_critic_params, batch, key, eta))
         quantiles = critic.apply(critic_params, batch.obs, batch.action)
         loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped, config.huber_kappa)
         return loss, {"target_mean": jnp.mean(target)}
@@ -112,12 +114,14 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
                           critic_opt_state=critic_opt.init(critic_params),
                           grad_steps=jnp.zeros((), jnp.int32))
 
-    def update(state: TrainState, batch: Transition, key, num_clipped):
+    def update(state: TrainState, batch: Transition, key, num_clipped, eta=config.eta):
+        """One gradient step at K = `num_clipped` and temperature `eta` (both may be traced: the
+        agents of a sweep differ in them, `kdac_jax.agent.Hyperparams`)."""
         # the named scopes label the compiled ops for profiles (bench/profile_update.py)
         with jax.named_scope("critic_update"):
             (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
                 state.critic_params, state.target_actor_params, state.target_critic_params, batch,
-                key, num_clipped)
+                key, num_clipped, eta)
             with jax.named_scope("adam"):
                 c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
                 critic_params = optax.apply_updates(state.critic_params, c_updates)

@@ -1,8 +1,11 @@
 """Run logs -> PNG plots: learning curves with a std band across seeds, Q-bias curves (Fig. 4) and
 environment steps to a return threshold (Fig. 5).
 
-A group is a label and a list of run directories; a multi-seed run counts once per seed.
+A group is a label and a list of run directories; a multi-seed run counts once per seed. Each
+setting of a sweep is a run directory of its own (<run dir>/sweep/<setting>); `--sweep RUN_DIR`
+makes one group of each.
   python -m kdac_jax.plots --group KDAC=runs/a,runs/b --group noKL=runs/c --threshold 3000 --out plots/
+  python -m kdac_jax.plots --sweep runs/ant-sweep --out plots/
 """
 
 import argparse
@@ -177,8 +180,10 @@ def plot_steps_to_threshold(groups: dict, threshold: float, path,
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m kdac_jax.plots", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--group", action="append", required=True, metavar="LABEL=DIR[,DIR...]",
+    parser.add_argument("--group", action="append", default=[], metavar="LABEL=DIR[,DIR...]",
                         help="a label and its run directories")
+    parser.add_argument("--sweep", action="append", default=[], metavar="RUN_DIR",
+                        help="a sweep's run directory: one group per setting, named by it")
     parser.add_argument("--threshold", type=float, default=None, help="return for steps-to-threshold")
     parser.add_argument("--out", default="plots", help="folder for the PNG files")
     args = parser.parse_args(argv)
@@ -191,6 +196,13 @@ def main(argv=None):
         if missing:
             parser.error(f"no metrics.jsonl in {', '.join(missing)}")
         groups[label] = dirs.split(",")
+    for sweep_dir in args.sweep:
+        settings = sorted(p.parent for p in pathlib.Path(sweep_dir).glob("sweep/*/metrics.jsonl"))
+        if not settings:
+            parser.error(f"--sweep {sweep_dir!r}: no sweep/<setting>/metrics.jsonl there")
+        groups.update({setting.name: [str(setting)] for setting in settings})
+    if not groups:
+        parser.error("give at least one --group or --sweep")
     out = pathlib.Path(args.out)
     written = [plot_learning_curves(groups, out / "learning_curves.png"),
                plot_q_bias(groups, out / "q_bias.png")]

@@ -1,11 +1,14 @@
 """A run directory: making one, who owns it, what it holds, and its summary.
 
 A run dir holds config.yaml (the resolved config), metrics.jsonl, tb/, checkpoints/ and, once the
-run has finished, summary.json. One process at a time owns it, through an OS lock on its `.lock`
+run has finished, summary.json. A sweep's run dir also holds sweep/<setting>/ for each of its
+settings: that setting's config.yaml, metrics.jsonl, tb/ and summary.json as a num_seeds run of it
+would write them (its checkpoints are the sweep's), and `setting.json` naming the sweep it is part of. One process at a time owns it, through an OS lock on its `.lock`
 file: the OS releases the lock when the owner ends, however it ends (SIGKILL included), so a lock
 is never stale.
 """
 
+import dataclasses
 import fcntl
 import json
 import os
@@ -22,6 +25,7 @@ from kdac_jax import config as config_lib
 from kdac_jax.metrics_log import read_metrics
 
 LOCK_FILE = ".lock"
+SETTING_FILE = "setting.json"  # marks sweep/<setting>/ as part of a sweep's run dir
 _held: dict[str, object] = {}  # run dirs this process owns -> their open lock files
 
 
@@ -104,6 +108,7 @@ def new_run_dir(config) -> pathlib.Path:
         missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
     except OSError as err:  # e.g. a name too long for the file system
         raise cannot(err) from None
+    part_of_sweep(run_dir)
     if holds_run:
         raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
                           "resume it with --resume, or pick another --run_name / --output_dir")
@@ -129,6 +134,7 @@ def new_run_dir(config) -> pathlib.Path:
 def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     """The saved run's config with `overrides`; refuses changes to what the saved state means."""
     run_dir = pathlib.Path(run_dir)
+    part_of_sweep(run_dir)
     if not (run_dir / "config.yaml").is_file():
         raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
     if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
@@ -153,6 +159,48 @@ def remove_if_never_ran(run_dir) -> None:
     if run_dir.is_dir() and never_ran(run_dir):
         release(run_dir)
         shutil.rmtree(run_dir)
+
+
+def part_of_sweep(run_dir) -> None:
+    """RunDirError for a sweep's setting folder: only the sweep's own run dir trains or resumes."""
+    marker = pathlib.Path(run_dir) / SETTING_FILE
+    if marker.is_file():
+        sweep_dir = pathlib.Path(run_dir).resolve().parent.parent
+        raise RunDirError(f"{str(run_dir)!r} is one setting of the sweep in {str(sweep_dir)!r}; "
+                          "resume or extend that run dir instead")
+
+
+def setting_dirs(run_dir, config) -> dict[str, pathlib.Path]:
+    """Setting label -> its folder, for a sweep's run dir ({} without a sweep)."""
+    if not config.sweep.strip():
+        return {}
+    return {config_lib.setting_label(s): pathlib.Path(run_dir) / "sweep" / config_lib.setting_label(s)
+            for s in config.sweep_settings()}
+
+
+def write_setting_dirs(run_dir, config) -> dict[str, pathlib.Path]:
+    """Makes (or updates) each setting's folder with its config.yaml and setting.json."""
+    dirs = setting_dirs(run_dir, config)
+    for index, (setting, path) in enumerate(zip(config.sweep_settings(), dirs.values())):
+        path.mkdir(parents=True, exist_ok=True)
+        alone = dataclasses.replace(config.setting_config(setting), output_dir=str(path.parent),
+                                    run_name=path.name)
+        write_atomic(path / "config.yaml", yaml.safe_dump(config_lib.to_dict(alone)))
+        write_atomic(path / SETTING_FILE, json.dumps(
+            {"sweep_run_dir": "../..", "setting": setting, "setting_index": index,
+             "agents": list(range(index * config.num_seeds, (index + 1) * config.num_seeds))},
+            indent=2))
+    return dirs
+
+
+def setting_of(run_dir) -> dict | None:
+    """A setting folder's setting.json (its sweep run dir resolved), or None for any other dir."""
+    marker = pathlib.Path(run_dir) / SETTING_FILE
+    if not marker.is_file():
+        return None
+    info = json.loads(marker.read_text())
+    info["sweep_run_dir"] = str((pathlib.Path(run_dir) / info["sweep_run_dir"]).resolve())
+    return info
 
 
 def finished_at(run_dir, config) -> int | None:

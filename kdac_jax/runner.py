@@ -14,7 +14,6 @@ import threading
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import yaml
 from tqdm import tqdm
@@ -23,8 +22,9 @@ from kdac_jax import checkpoint
 from kdac_jax import config as config_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
 from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_config,
-                              summarize, write_atomic, write_summary)
-from kdac_jax.trainer import abstract_like, initial_key, make_train
+                              setting_dirs, summarize, write_atomic, write_setting_dirs,
+                              write_summary)
+from kdac_jax.trainer import abstract_like, eval_key, initial_key, make_train
 
 __all__ = ["NonFiniteError", "RunDirError", "Stopped", "finished_at", "final_line", "new_run_dir",
            "resume_config", "train"]
@@ -54,12 +54,6 @@ def _crossed(before: int, after: int, every: int) -> bool:
     return after // every > before // every
 
 
-def _eval_key(config, env_steps: int):
-    keys = [jax.random.fold_in(jax.random.PRNGKey(config.seed + i + 7919), env_steps)
-            for i in range(config.num_seeds)]
-    return keys[0] if config.num_seeds == 1 else jnp.stack(keys)
-
-
 def _over_seeds(metrics: dict, num_seeds: int) -> dict:
     """With several seeds: the mean under each key, plus `<key>/seeds_std` and `<key>/seed_<i>`."""
     if num_seeds == 1:
@@ -72,6 +66,58 @@ def _over_seeds(metrics: dict, num_seeds: int) -> dict:
         out[f"{key}/seeds_std"] = finite.std() if finite.size else np.nan
         out.update({f"{key}/seed_{i}": v for i, v in enumerate(values)})
     return out
+
+
+def _by_setting(metrics: dict, config) -> dict:
+    """A chunk's metrics over its agents: `_over_seeds`; for a sweep, each setting's under
+    `<setting>/` (agents m of setting j are j * num_seeds ... (j + 1) * num_seeds - 1)."""
+    if not config.sweep.strip():
+        return _over_seeds(metrics, config.num_seeds)
+    seeds, out = config.num_seeds, {}
+    for j, setting in enumerate(config.sweep_settings()):
+        part = {k: np.reshape(v, -1)[j * seeds:(j + 1) * seeds] for k, v in metrics.items()}
+        part = part if seeds > 1 else {k: v[0] for k, v in part.items()}
+        label = config_lib.setting_label(setting)
+        out.update({f"{label}/{k}": v for k, v in _over_seeds(part, seeds).items()})
+    return out
+
+
+def setting_part(record: dict, label: str, labels) -> dict:
+    """One sweep setting's part of a record: its `<label>/` keys unprefixed, plus the keys that
+    belong to no setting (env_steps, wall_s, throughput)."""
+    prefixes = tuple(f"{other}/" for other in labels)
+    return {(k[len(label) + 1:] if k.startswith(f"{label}/") else k): v for k, v in record.items()
+            if k.startswith(f"{label}/") or not k.startswith(prefixes)}
+
+
+class _SettingLogs:
+    """A sweep's per-setting logs (sweep/<setting>/metrics.jsonl and tb/), each a num_seeds run's."""
+
+    def __init__(self, run_dir, config, earlier: list[dict], resume: bool):
+        # a resume records its config once its first chunk trained, as the sweep's config.yaml
+        self.dirs = setting_dirs(run_dir, config) if resume else write_setting_dirs(run_dir, config)
+        for label, path in self.dirs.items():
+            path.mkdir(parents=True, exist_ok=True)  # what the kept part of the sweep's log says
+            write_atomic(path / "metrics.jsonl", "".join(
+                json.dumps(setting_part(r, label, self.dirs)) + "\n" for r in earlier))
+        self.logs = {label: MetricsLog(path) for label, path in self.dirs.items()}
+
+    def write(self, env_steps: int, metrics: dict) -> None:
+        for label, log in self.logs.items():
+            log.write(env_steps, setting_part(metrics, label, self.logs))
+
+    def summaries(self, records: list[dict], env_steps: int, finished: bool) -> dict:
+        out = {}
+        for label, path in self.dirs.items():
+            part = [setting_part(r, label, self.dirs) for r in records]
+            out[label] = summarize(path, part, env_steps, finished)
+            if finished:
+                write_summary(path, out[label])
+        return out
+
+    def close(self):
+        for log in self.logs.values():
+            log.close()
 
 
 def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None,
@@ -104,11 +150,14 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     if config.end_env_steps != config.total_steps:
         _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
              f"(whole vectorised steps of num_envs={config.num_envs})")
-    unclipped = config.unclipped_from()
-    if unclipped is not None:
-        _say(f"warning: k_end={config.k_end} with num_quantiles={config.num_quantiles} clips no "
-             f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on; at N = 25 the ant "
-             "preset did not learn where N = 100 did (docs/RESULTS.md)")
+    for setting in config.sweep_settings():
+        alone = config.setting_config(setting)
+        unclipped = alone.unclipped_from()
+        if unclipped is not None:
+            _say(f"warning: k_end={alone.k_end} with num_quantiles={config.num_quantiles} clips no "
+                 f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on"
+                 f"{f' (sweep setting {config_lib.setting_label(setting)})' if setting else ''}; "
+                 "at N = 25 the ant preset did not learn where N = 100 did (docs/RESULTS.md)")
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)
@@ -132,7 +181,7 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
         lengths = config.chunk_lengths(int(np.max(carry.env_steps)) if resume else
                                        config.warmup_env_steps * config.num_envs)
         compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in sorted(set(lengths))}
-        evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, _eval_key(config, 0))
+        evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, eval_key(config, 0))
         warmed = None if resume else pool.submit(trainer.warmup, carry)
         pending = [f for f in (*compiling.values(), evaluate_compiled, warmed) if f is not None]
         while not all(f.done() for f in pending):  # short waits, not one C call: a signal gets in
@@ -144,7 +193,9 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     _say(f"compiled in {compile_s:.1f} s")
     stop.training = True
     checkpointer = checkpoint.Checkpointer(run_dir, config)
-    log = MetricsLog(run_dir)
+    sweep = bool(config.sweep.strip())
+    log = MetricsLog(run_dir, tensorboard=not sweep)  # a sweep's settings have their own tb/
+    settings = _SettingLogs(run_dir, config, earlier, resume) if sweep else None
 
     end_steps = config.end_env_steps
     env_steps = int(np.max(carry.env_steps))
@@ -168,17 +219,19 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
             _check_finite(metrics, env_steps, saved_at)
             if resume and len(records) == len(earlier):  # the resumed config trains: record it
                 write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
+                write_setting_dirs(run_dir, config)
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
-                metrics.update(jax.device_get(evaluate(carry, _eval_key(config, env_steps))))
-            metrics = _over_seeds(metrics, config.num_seeds)
-            if "eval/episode_return" in metrics:
-                last_eval = float(metrics["eval/episode_return"])
-            metrics["training/sps"] = config.num_seeds * length * config.num_envs / elapsed  # all seeds
-            metrics["training/updates_per_s"] = (
-                config.num_seeds * length * config.updates_per_env_step / elapsed)
+                metrics.update(jax.device_get(evaluate(carry, eval_key(config, env_steps))))
+            metrics = _by_setting(metrics, config)
+            last_eval = _eval_text(metrics) or last_eval
+            agents = config.num_members  # throughput of all agents together
+            metrics["training/sps"] = agents * length * config.num_envs / elapsed
+            metrics["training/updates_per_s"] = agents * length * config.updates_per_env_step / elapsed
             metrics["training/compile_s"] = compile_offset + compile_s
             metrics["wall_s"] = wall_offset + time.time() - start
             records.append(log.write(env_steps, metrics))
+            if settings is not None:
+                settings.write(env_steps, metrics)
             if on_record is not None:
                 on_record(records[-1])
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
@@ -188,8 +241,7 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
                                     (env_steps - start_steps) / (time.time() - loop_start)))
             bar.update(env_steps - before)
             bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
-                            ups=f"{metrics['training/updates_per_s']:.0f}",
-                            eval=f"{last_eval:.1f}" if last_eval is not None else "-")
+                            ups=f"{metrics['training/updates_per_s']:.0f}", eval=last_eval or "-")
         if saved_at != env_steps:  # stopped early (a signal, max_chunks): keep where it got to
             saved_at = checkpointer.save(carry)
     except OSError as err:  # the disk filled up, the folder went away: what is on disk stays valid
@@ -198,11 +250,15 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     finally:
         bar.close()
         log.close()
+        if settings is not None:
+            settings.close()
         checkpointer.close()
     if stop.signum:
         _say(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}")
         raise Stopped(stop.signum)
     summary = summarize(run_dir, records, env_steps, finished=env_steps >= end_steps)
+    if settings is not None:
+        summary["settings"] = settings.summaries(records, env_steps, summary["finished"])
     if summary["finished"]:
         write_summary(run_dir, summary)
     return summary
@@ -212,11 +268,18 @@ def _say(line: str) -> None:
     tqdm.write(line, file=sys.stderr)
 
 
+def _eval_text(metrics: dict) -> str:
+    """This record's mean evaluation return ('' if none), per setting for a sweep."""
+    returns = [(k[:-len("eval/episode_return")], v) for k, v in metrics.items()
+               if k.endswith("eval/episode_return")]
+    return ", ".join(f"{label.rstrip('/')} {v:.1f}".strip() for label, v in returns)
+
+
 def _progress_line(name, env_steps, end_steps, metrics, last_eval, steps_per_s) -> str:
     eta = (end_steps - env_steps) / steps_per_s if steps_per_s > 0 else float("nan")
     return (f"{name}: {env_steps:,}/{end_steps:,} env steps, {metrics['training/sps']:,.0f} steps/s, "
             f"{metrics['training/updates_per_s']:,.0f} updates/s, last eval "
-            f"{'-' if last_eval is None else f'{last_eval:.1f}'}, ETA {_duration(eta)}")
+            f"{last_eval or '-'}, ETA {_duration(eta)}")
 
 
 def _duration(seconds: float) -> str:
@@ -282,7 +345,12 @@ def _kept(saved_at: int | None) -> str:
 
 
 def final_line(summary: dict) -> str:
-    ret = summary["eval/episode_return"]
+    shown = lambda ret: "n/a" if ret is None else f"{ret:.2f}"
+    if "settings" in summary:
+        returns = "; ".join(f"{label} {shown(s['eval/episode_return'])}"
+                            for label, s in summary["settings"].items())
+    else:
+        returns = shown(summary["eval/episode_return"])
     return (f"done: {summary['env_steps']} env steps in {summary['wall_s']:.1f} s "
             f"(compile and warmup {summary['compile_s']:.1f} s), final eval return "
-            f"{'n/a' if ret is None else f'{ret:.2f}'}, run dir {summary['run_dir']}")
+            f"{returns}, run dir {summary['run_dir']}")

@@ -9,14 +9,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from kdac_jax.config import ConfigError
-from kdac_jax.host_envs import is_host_env
 
 DATA_AXIS = "data"
 
 
 def resolve_num_devices(config) -> int:
     """The number of devices the run uses (config.num_devices, 0 = all local ones), checked."""
-    if is_host_env(config.env):  # one agent, on the default device
+    if config.host_env:  # one agent, on the default device
         return 1
     available = jax.local_device_count()
     count = config.num_devices or available
@@ -28,9 +27,11 @@ def resolve_num_devices(config) -> int:
             if getattr(config, field) % count:
                 raise ConfigError(f"{field}={getattr(config, field)} is invalid: must be a multiple "
                                   f"of the {count} devices used")
-        if config.num_seeds > 1:
-            raise ConfigError(f"num_seeds={config.num_seeds} is invalid with {count} devices: "
-                              "several seeds run on one device (set num_devices=1)")
+        if config.num_members > 1:
+            what = f"num_seeds={config.num_seeds}" + (
+                f" with sweep={config.sweep!r} ({config.num_members} agents)" if config.sweep else "")
+            raise ConfigError(f"{what} is invalid with {count} devices: several agents (seeds, "
+                              "sweep settings) run on one device (set num_devices=1)")
     return count
 
 

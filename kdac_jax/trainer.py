@@ -9,18 +9,18 @@ import dataclasses
 import jax
 
 from kdac_jax.agent import (LearningSteps, Trainer, TrainingCarry, abstract_like, chunk_metrics,
-                            initial_key, make_learning_steps)
+                            eval_key, ignore_trace, initial_key, make_learning_steps,
+                            member_hyperparams)
 from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_evaluator
-from kdac_jax.host_envs import is_host_env
 from kdac_jax.learner import make_learner
 from kdac_jax.sharding import carry_shardings, make_mesh, replicated, resolve_num_devices
 
 __all__ = ["LearningSteps", "Trainer", "TrainingCarry", "abstract_like", "chunk_metrics",
-           "initial_key", "make_learning_steps", "make_train"]
+           "eval_key", "initial_key", "make_learning_steps", "make_train"]
 
 
-def make_train(config) -> Trainer:
+def make_train(config, on_trace=ignore_trace) -> Trainer:
     """Builds the jitted functions of a run.
 
     - `init(key) -> carry`: fresh networks, empty buffer, reset envs;
@@ -34,15 +34,19 @@ def make_train(config) -> Trainer:
       `compile_evaluate(carry, key)` returns it compiled ahead of time.
     The `compile_*` functions take concrete or abstract (`jax.ShapeDtypeStruct`) arguments, so they
     can run in threads while the warmup runs (`kdac_jax.runner`).
+    `on_trace(name)` is called whenever `warmup`, `train_chunk` or `evaluate` is traced, that is
+    compiled (tests count these to assert that a run compiles each once).
 
-    With `config.num_seeds` S > 1 each function maps over a leading seed axis of the carry, the keys
-    (`initial_key`) and the metrics. With several devices the carry is sharded across them
+    With M = `config.num_members` > 1 agents (seeds, and the settings of `config.sweep`) each
+    function maps over a leading agent axis of the carry, the keys (`initial_key`) and the
+    metrics; agent m trains with its own `Hyperparams` (k_start, k_end, eta), baked into the
+    program as constants along that axis. With several devices the carry is sharded across them
     (`kdac_jax.sharding`); the functions are the same. A `gym:` env is stepped on the host
     (`kdac_jax.host_trainer`) around the same jitted learning step.
     """
-    if is_host_env(config.env):
+    if config.host_env:
         from kdac_jax.host_trainer import make_host_train
-        return make_host_train(config)
+        return make_host_train(config, on_trace)
     num_devices = resolve_num_devices(config)
     mesh = make_mesh(num_devices) if num_devices > 1 else None
     venv = make_vector_env(config)
@@ -50,7 +54,8 @@ def make_train(config) -> Trainer:
     learner = make_learner(config, venv.obs_size, venv.action_size)
     evaluate_params = make_evaluator(eval_venv, learner.policy, learner.q_clip, config.discount)
     steps = make_learning_steps(config, learner, mesh)
-    trace_counts = {"warmup": 0, "train_chunk": 0, "evaluate": 0}
+    hparams = member_hyperparams(config)
+    many = config.num_members > 1
 
     def init(key) -> TrainingCarry:
         key, learner_key, env_key = jax.random.split(key, 3)
@@ -62,7 +67,7 @@ def make_train(config) -> Trainer:
         return carry.replace(env_state=env_state), transition, stats
 
     def warmup(carry: TrainingCarry) -> TrainingCarry:
-        trace_counts["warmup"] += 1
+        on_trace("warmup")
 
         def random_step(carry, _):
             key, action = steps.random_action(carry)
@@ -72,29 +77,34 @@ def make_train(config) -> Trainer:
         carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
         return carry
 
-    def env_step(carry: TrainingCarry, _):
+    def env_step(carry: TrainingCarry, hp):
         key, action, update_key = steps.act(carry, carry.env_state.brax_state.obs)
         carry, transition, stats = collect(carry.replace(key=key), action)
-        carry, metrics = steps.learn(steps.store(carry, transition), update_key)
+        carry, metrics = steps.learn(steps.store(carry, transition), update_key, hp)
         metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
         return carry, metrics
 
     def chunk_of(length: int):
-        def train_chunk(carry: TrainingCarry):
-            trace_counts["train_chunk"] += 1
-            carry, per_step = jax.lax.scan(env_step, carry, None, length=length)
+        def agent_chunk(carry: TrainingCarry, hp):
+            carry, per_step = jax.lax.scan(lambda c, _: env_step(c, hp), carry, None, length=length)
             return carry, chunk_metrics(carry, per_step)
 
-        train_chunk = jax.vmap(train_chunk) if config.num_seeds > 1 else train_chunk
+        def train_chunk(carry: TrainingCarry):
+            on_trace("train_chunk")
+            return (jax.vmap(agent_chunk) if many else agent_chunk)(carry, hparams)
+
         return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
 
-    def evaluate(carry: TrainingCarry, key):
-        trace_counts["evaluate"] += 1
+    def agent_evaluate(carry: TrainingCarry, key, hp):
         return evaluate_params(carry.train_state.actor_params, carry.train_state.critic_params,
-                               steps.clipped_at(carry.env_steps), key)
+                               steps.clipped_at(carry.env_steps, hp), key)
 
-    if config.num_seeds > 1:  # independent agents side by side in one program: a leading seed axis
-        init, warmup, evaluate = jax.vmap(init), jax.vmap(warmup), jax.vmap(evaluate)
+    def evaluate(carry: TrainingCarry, key):
+        on_trace("evaluate")
+        return (jax.vmap(agent_evaluate) if many else agent_evaluate)(carry, key, hparams)
+
+    if many:  # independent agents side by side in one program: a leading agent axis
+        init, warmup = jax.vmap(init), jax.vmap(warmup)
     carry_layout, chunk_layout = {}, {}
     if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
         shardings = carry_shardings(jax.eval_shape(init, initial_key(config)), mesh)
@@ -112,6 +122,6 @@ def make_train(config) -> Trainer:
                    train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate,
                    compile_evaluate=lambda carry, key: evaluate.lower(carry, key).compile(),
-                   learner=learner, venv=venv, trace_counts=trace_counts)
+                   learner=learner, venv=venv)
 
 

@@ -1,10 +1,32 @@
+import collections
 import os
+import shutil
 import sys
+import tempfile
 import warnings
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
+SUITE_CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
+
+
+def pytest_configure(config):
+    """One JAX persistent compilation cache for the whole suite, in a temporary folder made by the
+    main pytest process and inherited by its xdist workers and every subprocess a test starts:
+    the many tests that compile the same tiny programs compile them once (about half the suite's
+    time on 2 cores). The programs and their results are the same; only compiling is skipped.
+    A test that sets its own cache dir (--compilation_cache_dir) uses that one."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or SUITE_CACHE_VAR in os.environ:
+        return
+    os.environ[SUITE_CACHE_VAR] = tempfile.mkdtemp(prefix="kdac-test-jax-cache-")
+    config._kdac_suite_cache = os.environ[SUITE_CACHE_VAR]
+
+
+def pytest_unconfigure(config):
+    made = getattr(config, "_kdac_suite_cache", None)
+    if made:
+        shutil.rmtree(made, ignore_errors=True)
 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
 
 from kdac_jax.config import KDACConfig  # noqa: E402
@@ -13,6 +35,13 @@ TINY = dict(env="point_mass", num_envs=4, total_steps=4000, episode_length=50,
             actor_hidden=(32, 32), critic_hidden=(32, 32), num_quantiles=8, mc_samples=4,
             batch_size=32, warmup_steps=200, buffer_size=4000, update_ratio=0.5,
             log_every=200, eval_every=1000, eval_episodes=4)
+
+
+class TraceCounter(collections.Counter):
+    """`make_train(config, on_trace=TraceCounter())`: how often each jitted function was traced."""
+
+    def __call__(self, name: str) -> None:
+        self[name] += 1
 
 
 def tiny_config(**overrides) -> KDACConfig:

@@ -103,6 +103,6 @@ def test_diagnose_cartpole_script_reports_every_seed():
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["env_steps"] == 3000 and result["set"] == {"total_steps": "3000", "actor_lr": "1e-4"}
+    assert result["env_steps"] == 3000 and result["set"] == {"total_steps": 3000, "actor_lr": 1e-4}
     assert len(result["returns"]) == 2 and all(1 <= r <= 200 for r in result["returns"])
     assert len(result["action_saturation"]) == 2

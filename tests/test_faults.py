@@ -130,7 +130,7 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
         start, deadline = records(), time.time() + 120
         while proc.poll() is None and records() <= start and time.time() < deadline:
             time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, 0.3))
+        time.sleep(rng.uniform(0.0, 0.1))  # soon after a record: often mid-save, and a few chunks at most
         if proc.poll() is not None:
             break  # finished before this kill
         proc.send_signal(signal.SIGKILL)

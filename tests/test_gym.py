@@ -14,6 +14,8 @@ from kdac_jax.host_envs import HostVectorEnv
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import initial_key, make_train
 
+from conftest import TraceCounter
+
 pytest.importorskip("gymnasium")
 
 TINY = dict(total_steps=600, warmup_steps=200, num_quantiles=8, mc_samples=4, batch_size=32,
@@ -74,13 +76,14 @@ def test_termination_is_stored_as_terminal():
 
 def test_no_recompilation_across_chunks():
     config = make_config({"env": "gym:Swimmer-v5", **TINY})
-    trainer = make_train(config)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(initial_key(config)))
     chunk = trainer.compile_chunk(carry)
     for _ in range(3):
         carry, metrics = chunk(carry)
     assert int(metrics["env_steps"]) == 200 + 3 * 100
-    assert trainer.trace_counts["train_chunk"] == 1 and trainer.trace_counts["act"] == 1
+    assert traces["train_chunk"] == 1 and traces["act"] == 1
     assert int(carry.train_state.grad_steps) == 300  # one update per transition
 
 

@@ -7,7 +7,7 @@ import pytest
 from kdac_jax import checkpoint
 from kdac_jax.trainer import make_train
 
-from conftest import tiny_config
+from conftest import TraceCounter, tiny_config
 
 SIZES = {"ant": (27, 8), "halfcheetah": (17, 6), "walker2d": (17, 6)}
 
@@ -18,7 +18,8 @@ def test_mjx_env_trains_and_checkpoints(env, tmp_path):
                          batch_size=16, episode_length=30, actor_hidden=(16,), critic_hidden=(16,),
                          num_quantiles=4, mc_samples=2, update_ratio=0.5, log_every=20,
                          eval_episodes=2, buffer_size=100)
-    trainer = make_train(config)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
     obs_size, action_size = SIZES[env]
     assert (trainer.venv.obs_size, trainer.venv.action_size) == (obs_size, action_size)
     carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
@@ -29,7 +30,7 @@ def test_mjx_env_trains_and_checkpoints(env, tmp_path):
     assert int(metrics["env_steps"]) == 40 + 3 * 20
     for key in ("training/critic_loss", "training/actor_loss", "training/q_clip"):
         assert np.isfinite(float(metrics[key])), key
-    assert trainer.trace_counts["train_chunk"] == 1
+    assert traces["train_chunk"] == 1
     stored = np.asarray(carry.buffer.data.next_obs[: int(carry.buffer.size)])
     assert np.all(np.isfinite(stored))
     result = trainer.evaluate(carry, jax.random.PRNGKey(1))

@@ -10,19 +10,20 @@ from kdac_jax import checkpoint, runner
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import initial_key, make_train
 
-from conftest import tiny_config
+from conftest import TraceCounter, tiny_config
 
 
 def test_seeds_differ_shapes_right_and_seed_i_is_the_single_run_with_seed_plus_i():
     config = tiny_config(num_seeds=3, seed=10)
-    trainer = make_train(config)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(initial_key(config)))
     carry, metrics = trainer.train_chunk(carry)
     assert carry.buffer.data.obs.shape == (3, config.buffer_size, 2)
     assert metrics["training/critic_loss"].shape == (3,)
     kernels = np.asarray(carry.train_state.actor_params["params"]["Dense_0"]["kernel"])
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
-    assert trainer.trace_counts["train_chunk"] == 1
+    assert traces["train_chunk"] == 1
 
     single_config = dataclasses.replace(config, num_seeds=1, seed=11)
     single = make_train(single_config)

@@ -15,17 +15,18 @@ from conftest import tiny_config
 
 SCRIPT = r"""
 import jax, numpy as np
-from conftest import tiny_config
+from conftest import TraceCounter, tiny_config
 from kdac_jax.trainer import initial_key, make_train
 assert jax.local_device_count() == 2, jax.devices()
 results = {}
 for devices in (1, 2):
     config = tiny_config(num_devices=devices, num_envs=4, batch_size=32, buffer_size=4000)
-    trainer = make_train(config)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(initial_key(config)))
     for _ in range(3):
         carry, metrics = trainer.train_chunk(carry)
-    assert trainer.trace_counts["train_chunk"] == 1
+    assert traces["train_chunk"] == 1
     results[devices] = (jax.device_get(carry), jax.device_get(metrics), carry)
 (one, m1, _), (two, m2, sharded) = results[1], results[2]
 obs = sharded.buffer.data.obs

@@ -9,7 +9,7 @@ import numpy as np
 from kdac_jax.envs import make_vector_env
 from kdac_jax.trainer import make_train
 
-from conftest import tiny_config
+from conftest import TraceCounter, tiny_config
 
 
 def random_policy_return(config, episodes=64):
@@ -32,7 +32,8 @@ def test_learns_point_mass_far_above_random_policy():
     config = tiny_config(num_envs=8, total_steps=12_000, warmup_steps=1000, batch_size=64,
                          actor_hidden=(64, 64), critic_hidden=(64, 64), num_quantiles=16,
                          mc_samples=8, log_every=1000, buffer_size=12_000, eval_episodes=16)
-    trainer = make_train(config)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
     assert int(carry.env_steps) == 1000 and int(carry.buffer.size) == 1000
     assert int(carry.train_state.grad_steps) == 0
@@ -44,8 +45,8 @@ def test_learns_point_mass_far_above_random_policy():
     random_return = random_policy_return(config)
     # the trained policy scores about 45 of at most 50; uniform random actions about 8
     assert float(result["eval/episode_return"]) > random_return + 20.0, (result, random_return)
-    assert trainer.trace_counts["train_chunk"] == 1  # no recompilation after the first chunk
-    assert trainer.trace_counts["warmup"] == 1
+    assert traces["train_chunk"] == 1  # no recompilation after the first chunk
+    assert traces["warmup"] == 1
 
 
 def test_learns_to_balance_cartpole_where_falling_ends_the_episode():
@@ -70,7 +71,8 @@ def test_learns_to_balance_cartpole_where_falling_ends_the_episode():
 
 def test_chunk_metrics_and_k_schedule():
     config = tiny_config(total_steps=4000, warmup_steps=200, k_start=0.5, k_end=0.125, k_decay=0.5)
-    trainer = make_train(config)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
     ks = []
     for _ in range(9):
@@ -81,7 +83,7 @@ def test_chunk_metrics_and_k_schedule():
         ks.append(int(metrics["training/num_clipped"]))
     # N = 8: K falls from floor(0.5 * 8) = 4 toward floor(0.125 * 8) = 1 within T * d_decay = 2000 steps
     assert ks[0] <= 4 and ks[-1] == 1 and all(a >= b for a, b in zip(ks, ks[1:]))
-    assert trainer.trace_counts["train_chunk"] == 1
+    assert traces["train_chunk"] == 1
 
 
 def test_acting_uses_target_actor():

@@ -1,0 +1,250 @@
+"""Score and film a run's checkpoint: deterministic episodes with the online actor, the critic's
+overestimation (Q bias) on them, and a rollout video, as the training run's own evaluation does.
+
+  python -m kdac_jax.evaluate RUN_DIR [--episodes N] [--step S] [--video rollout.gif] [--json out.json]
+
+A sweep's setting folder (RUN_DIR/sweep/<setting>) scores that setting's agents. The notebook
+(notebooks/restore_and_evaluate.ipynb) calls the same functions.
+"""
+
+import argparse
+import ctypes.util
+import importlib.util
+import json
+import os
+import pathlib
+import sys
+
+GL_LIBRARIES = {"osmesa": "OSMesa", "egl": "EGL"}
+
+
+def check_gl() -> str | None:
+    """Where MUJOCO_GL names a backend whose library is missing, unsets it (MuJoCo would fail at
+    import, before anything could be scored) and returns why rendering will not work; else None.
+    Call it before anything imports mujoco."""
+    backend = os.environ.get("MUJOCO_GL", "").lower()
+    library = GL_LIBRARIES.get(backend)
+    if library is None or ctypes.util.find_library(library) is not None:
+        return None
+    del os.environ["MUJOCO_GL"]
+    return (f"MUJOCO_GL={backend} but no lib{library} is installed: MuJoCo rendering is off "
+            f"(install it, e.g. apt-get install {'libosmesa6' if backend == 'osmesa' else 'libegl1'})")
+
+
+def _run_of(run_dir) -> tuple[pathlib.Path, str | None]:
+    """(the run dir holding the checkpoints, the sweep setting's label or None)."""
+    from kdac_jax.run_dir import setting_of
+
+    part = setting_of(run_dir)
+    if part is None:
+        return pathlib.Path(run_dir), None
+    return pathlib.Path(part["sweep_run_dir"]), pathlib.Path(run_dir).name
+
+
+def score(run_dir, episodes: int | None = None, step: int | None = None,
+          seed: int | None = None) -> dict:
+    """Scores the checkpoint at `step` (the newest by default): `episodes` deterministic episodes
+    per agent (the run's eval_episodes by default), run in parallel, with the training run's
+    evaluation (`kdac_jax.evaluation`). The episodes' initial states come from `seed`; without one,
+    from the run's own evaluation key at that step, so that with the default episodes the scores
+    are the run's logged evaluation at that step (where it evaluated there).
+
+    Returns {"run_dir", "env_steps", "episodes", "agents": [per agent: its name ("seed i", or
+    "<setting>, seed i" in a sweep), eval/episode_return, its std over the episodes, eval/q_bias,
+    ...]}: one entry per agent of the run, or per seed of a sweep's setting folder.
+    """
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from kdac_jax import checkpoint, config as config_lib
+    from kdac_jax.agent import TrainingCarry, eval_key, initial_key
+    from kdac_jax.learner import TrainState
+    from kdac_jax.trainer import make_train
+
+    source, setting = _run_of(run_dir)
+    saved = checkpoint.load_config(source, step)
+    step = checkpoint.require_step(source, step)
+    config = dataclasses.replace(saved, eval_episodes=episodes or saved.eval_episodes).validate()
+    trainer = make_train(config)
+    shapes = jax.eval_shape(trainer.init, initial_key(config))
+    part = checkpoint.restore_part(source, step, {
+        "train_state": {"actor_params": shapes.train_state.actor_params,
+                        "critic_params": shapes.train_state.critic_params},
+        "env_steps": shapes.env_steps})
+    empty = {f.name: None for f in dataclasses.fields(TrainState)}
+    train_state = TrainState(**{**empty, **part["train_state"]})
+    carry = TrainingCarry(train_state=train_state, buffer=None, env_state=None, key=None,
+                          env_steps=jnp.asarray(part["env_steps"]))
+    if seed is None:
+        key = eval_key(config, step)
+    else:
+        keys = [jax.random.fold_in(jax.random.PRNGKey(seed), m) for m in range(config.num_members)]
+        key = keys[0] if len(keys) == 1 else jnp.stack(keys)
+    metrics = jax.device_get(trainer.evaluate(carry, key))
+    labels = [config_lib.setting_label(s) for s in config.sweep_settings()]
+    names = [f"{f'{label}, ' if config.sweep else ''}seed {i}" for label in labels
+             for i in range(config.num_seeds)]
+    agents = [{"agent": names[m], **{k: float(np.reshape(v, -1)[m]) for k, v in metrics.items()}}
+              for m in range(config.num_members)]
+    if setting is not None:
+        first = labels.index(setting) * config.num_seeds
+        agents = agents[first:first + config.num_seeds]
+    return {"run_dir": str(run_dir), "env_steps": int(np.max(part["env_steps"])),
+            "episodes": config.eval_episodes, "agents": agents}
+
+
+def report(scores: dict) -> str:
+    """Lines for a person: each agent's return (mean +- std over episodes) and Q bias."""
+    lines = [f"{scores['run_dir']} at env step {scores['env_steps']:,}, "
+             f"{scores['episodes']} deterministic episodes per agent:"]
+    for agent in scores["agents"]:
+        lines.append(f"  {agent['agent']}: return {agent['eval/episode_return']:.2f} +- "
+                     f"{agent['eval/episode_return_std']:.2f}, episode length "
+                     f"{agent['eval/episode_length']:.0f}, Q bias {agent['eval/q_bias']:.2f} "
+                     f"(over {agent['eval/q_bias_states']:.0f} states)")
+    return "\n".join(lines)
+
+
+def rollout_frames(run_dir, steps: int = 200, step: int | None = None, seed_index: int = 0,
+                   seed: int = 0) -> list:
+    """RGB frames [H, W, 3] of one deterministic episode (at most `steps` steps): MuJoCo rendering
+    for brax envs (needs MUJOCO_GL=egl or osmesa headless), gymnasium's for `gym:` envs,
+    matplotlib for point_mass and cartpole. Raises RuntimeError where rendering is not available."""
+    import jax
+    import numpy as np
+
+    from kdac_jax.api import load_policy
+    from kdac_jax.envs import make_env
+    from kdac_jax.host_envs import make_gym_env
+
+    policy, config = load_policy(run_dir, step, seed_index)
+    steps = min(steps, config.episode_length)  # the time limit ends an episode
+    if config.host_env:
+        env = make_gym_env(config.env, config.episode_length, render_mode="rgb_array")
+        obs, _ = env.reset(seed=seed)
+        low, high = env.action_space.low, env.action_space.high
+        frames = [env.render()]
+        for _ in range(steps):
+            action = np.asarray(policy(obs[None].astype(np.float32)))[0]
+            obs, _, terminated, truncated, _ = env.step(low + 0.5 * (action + 1.0) * (high - low))
+            frames.append(env.render())
+            if terminated or truncated:
+                break
+        env.close()
+        return frames
+    env = make_env(config.env, config.backend)
+    env_step, state = jax.jit(env.step), jax.jit(env.reset)(jax.random.PRNGKey(seed))
+    states = [state]
+    for _ in range(steps):
+        state = env_step(state, policy(state.obs[None])[0])
+        states.append(state)
+        if float(state.done) > 0.5:
+            break
+    if config.env in ("point_mass", "cartpole"):
+        return [_draw_local(config.env, np.asarray(s.obs)) for s in states]
+    try:
+        return env.render([s.pipeline_state for s in states], height=240, width=320)
+    except Exception as err:  # no OpenGL context on this machine
+        raise RuntimeError(f"MuJoCo rendering is not available here ({type(err).__name__}: {err}); "
+                           "set MUJOCO_GL=egl on a machine with a GPU driver, or MUJOCO_GL=osmesa "
+                           "with OSMesa installed") from None
+
+
+def _draw_local(env: str, obs):
+    """A small matplotlib picture of a point_mass or cartpole observation."""
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2.5, 2.5), dpi=60)
+    ax.set_xlim(-2, 2)
+    ax.set_ylim(-2, 2)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if env == "point_mass":
+        ax.plot(0, 0, "g+", ms=12)
+        ax.plot(obs[0], obs[1], "ro")
+    else:  # cartpole: obs = (x, x_dot, theta, theta_dot)
+        x, theta = obs[0], obs[2]
+        ax.plot([x - 0.3, x + 0.3], [0, 0], "k-", lw=6)
+        ax.plot([x, x + np.sin(theta)], [0, np.cos(theta)], "r-", lw=3)
+    fig.canvas.draw()
+    frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return frame
+
+
+def save_video(frames: list, path, fps: int = 20) -> pathlib.Path:
+    """Writes `frames` as a GIF (always available) or an MP4 (needs imageio-ffmpeg)."""
+    import imageio.v2 as imageio
+
+    path = pathlib.Path(path)
+    if path.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"video path {str(path)!r} must end in .gif or .mp4")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        imageio.mimsave(path, frames, duration=1.0 / fps)
+        return path
+    if importlib.util.find_spec("imageio_ffmpeg") is None:
+        raise ValueError(f"video path {str(path)!r}: MP4 needs imageio-ffmpeg "
+                         "(pip install imageio-ffmpeg); a .gif needs nothing more")
+    imageio.mimsave(path, frames, fps=fps)
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m kdac_jax.evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dir", help="a run directory made by train.py (or a sweep's setting folder)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="deterministic episodes per agent (default: the run's eval_episodes)")
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: newest)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the episodes' initial states (default: the run's own "
+                             "evaluation key at that step, which repeats its logged evaluation)")
+    parser.add_argument("--video", default=None, metavar="PATH.gif|PATH.mp4",
+                        help="also film one episode of the agent --seed_index")
+    parser.add_argument("--video_steps", type=int, default=200, help="at most this many steps filmed")
+    parser.add_argument("--seed_index", type=int, default=0, help="the agent filmed (multi-seed runs)")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write the scores as JSON")
+    args = parser.parse_args(argv)
+    gl_note = check_gl()
+    if args.video and not args.video.lower().endswith((".gif", ".mp4")):
+        parser.error(f"--video {args.video!r} must end in .gif or .mp4")
+    for name in ("episodes", "video_steps"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name} {getattr(args, name)} is invalid: must be >= 1")
+    if not (pathlib.Path(args.run_dir) / "config.yaml").is_file():
+        print(f"error: {args.run_dir!r} holds no run (no config.yaml)", file=sys.stderr)
+        return 2
+
+    from kdac_jax import checkpoint, config as config_lib
+
+    try:
+        scores = score(args.run_dir, args.episodes, args.step, args.seed)
+    except (checkpoint.CheckpointError, config_lib.ConfigError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(report(scores))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(scores, indent=2))
+    if args.video:
+        if gl_note:
+            print(f"note: {gl_note}", file=sys.stderr)
+        try:
+            frames = rollout_frames(args.run_dir, args.video_steps, args.step, args.seed_index,
+                                    args.seed or 0)
+            print(f"video: {save_video(frames, args.video)} ({len(frames)} frames)")
+        except (RuntimeError, ValueError, checkpoint.CheckpointError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,34 @@
+"""The import map of docs/DESIGN.md: every module imports only modules above it in one order
+(lazy imports inside functions included), so there is no circle and no import running back up."""
+
+import ast
+import pathlib
+
+PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
+ORDER = ["config", "losses", "networks", "replay_buffer", "host_envs", "envs", "learner",
+         "evaluation", "sharding", "agent", "host_trainer", "trainer", "checkpoint", "metrics_log",
+         "run_dir", "runner", "api", "evaluate", "cli", "plots", "__init__"]
+
+
+def imported_modules(path: pathlib.Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            if node.module == "kdac_jax":
+                names.update(alias.name for alias in node.names)
+            elif node.module.startswith("kdac_jax."):
+                names.add(node.module.split(".")[1])
+        elif isinstance(node, ast.Import):
+            names.update(a.name.split(".")[1] for a in node.names if a.name.startswith("kdac_jax."))
+    return names & set(ORDER)
+
+
+def test_every_module_is_in_the_order():
+    assert sorted(p.stem for p in PACKAGE.glob("*.py")) == sorted(ORDER)
+
+
+def test_imports_only_run_downwards():
+    upward = [(module, other) for module in ORDER
+              for other in imported_modules(PACKAGE / f"{module}.py")
+              if ORDER.index(other) >= ORDER.index(module)]
+    assert upward == []

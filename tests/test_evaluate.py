@@ -1,0 +1,70 @@
+"""`python -m kdac_jax.evaluate`: a checkpoint scored as the run evaluated itself, filmed, with bad
+input refused, and the MuJoCo GL guard."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from kdac_jax import evaluate, runner
+from kdac_jax.metrics_log import read_metrics
+
+from conftest import tiny_config
+
+
+@pytest.fixture(scope="module")
+def two_seed_run(tmp_path_factory):
+    config = tiny_config(num_seeds=2, total_steps=1000, output_dir=str(tmp_path_factory.mktemp("e")),
+                         run_name="run")
+    run_dir = runner.new_run_dir(config)
+    runner.train(config, run_dir, progress=False)
+    return run_dir
+
+
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "kdac_jax.evaluate", *map(str, args)],
+                          capture_output=True, text=True, timeout=300, env=env)
+
+
+def test_evaluate_repeats_the_logged_final_evaluation_and_films_it(two_seed_run, tmp_path):
+    last = read_metrics(two_seed_run)[-1]
+    out = tmp_path / "scores.json"
+    proc = _cli(two_seed_run, "--json", out, "--video", tmp_path / "v.gif", "--video_steps", 30)
+    assert proc.returncode == 0, proc.stderr
+    scores = json.loads(out.read_text())
+    assert scores["env_steps"] == 1000 and scores["episodes"] == 4
+    assert [a["agent"] for a in scores["agents"]] == ["seed 0", "seed 1"]
+    for i, agent in enumerate(scores["agents"]):
+        for key in ("eval/episode_return", "eval/q_bias_states", "eval/episode_length"):
+            np.testing.assert_allclose(agent[key], last[f"{key}/seed_{i}"], rtol=1e-6)
+    assert f"seed 1: return {scores['agents'][1]['eval/episode_return']:.2f} +-" in proc.stdout
+    frames = __import__("imageio.v2").v2.mimread(tmp_path / "v.gif")
+    assert 2 <= len(frames) <= 31 and frames[0].ndim == 3
+    other = evaluate.score(two_seed_run, episodes=6, seed=3)
+    assert other["episodes"] == 6 and len(other["agents"]) == 2
+    assert np.isfinite(other["agents"][0]["eval/episode_return"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{run}", "--episodes", "0"], "--episodes 0 is invalid: must be >= 1"),
+    (["{run}", "--video", "out.avi"], "--video 'out.avi' must end in .gif or .mp4"),
+    (["{tmp}/nothing"], "holds no run (no config.yaml)"),
+    (["{run}", "--step", "7"], "checkpoint 7 in"),
+])
+def test_bad_input_is_refused_with_a_message(two_seed_run, tmp_path, args, message):
+    proc = _cli(*[a.format(run=two_seed_run, tmp=tmp_path) for a in args])
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_gl_guard_turns_a_missing_library_into_a_note(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setattr(evaluate.ctypes.util, "find_library", lambda name: None)
+    note = evaluate.check_gl()
+    assert "MUJOCO_GL=osmesa but no libOSMesa is installed" in note and "MUJOCO_GL" not in os.environ
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setattr(evaluate.ctypes.util, "find_library", lambda name: f"lib{name}.so.1")
+    assert evaluate.check_gl() is None and os.environ["MUJOCO_GL"] == "egl"

@@ -1,0 +1,142 @@
+"""Sweeps: agents of one program that differ in k_start, k_end and eta (crossed with seeds), each
+matching the single run of its settings, logged per setting as a multi-seed run, resumed exactly."""
+
+import dataclasses
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+import kdac_jax
+from kdac_jax import checkpoint, runner
+from kdac_jax.config import ConfigError, make_config
+from kdac_jax.metrics_log import read_metrics
+from kdac_jax.run_dir import RunDirError
+from kdac_jax.trainer import initial_key, make_train
+
+from conftest import TraceCounter, tiny_config
+
+SWEEP = "k_start/k_end=0.25/0.125,0/0 eta=0.5,2"  # N = 8: K 2 -> 1, or 0 throughout
+LABELS = ["k_start=0.25_k_end=0.125_eta=0.5", "k_start=0.25_k_end=0.125_eta=2",
+          "k_start=0_k_end=0_eta=0.5", "k_start=0_k_end=0_eta=2"]
+
+
+def test_sweep_settings_cross_the_axes_and_agents_are_setting_major():
+    config = make_config({"sweep": SWEEP, "num_seeds": 2, "seed": 5})
+    assert config.num_members == 8
+    agents = config.member_configs()
+    assert [(a.k_start, a.k_end, a.eta, a.seed) for a in agents[:4]] == [
+        (0.25, 0.125, 0.5, 5), (0.25, 0.125, 0.5, 6), (0.25, 0.125, 2.0, 5), (0.25, 0.125, 2.0, 6)]
+    assert all(a.sweep == "" and a.num_seeds == 1 for a in agents)
+    assert make_config({}).member_configs() == [make_config({})]
+
+
+@pytest.mark.parametrize("sweep, message", [
+    ("k_start", "axis 'k_start' must look like name=v1,v2"),
+    ("lr=0.1,0.2", "unknown 'lr'"),
+    ("eta=1,1", "axis eta repeats a value"),
+    ("k_start/k_end=0.1", "'0.1' must give 2 value\\(s\\), one for each of k_start/k_end"),
+    ("eta=fast", "'fast' is not a number"),
+    ("eta=1 eta=2", "eta is swept twice"),
+    ("k_start=0", "its setting k_start=0 gives k_end=0.01 is invalid: must be <= k_start=0.0"),
+    ("eta=0.5,-1", "its setting eta=-1 gives eta=-1.0 is invalid: must be > 0"),
+    ("eta=nan", "its setting eta=nan gives eta=nan is invalid: must be finite"),
+])
+def test_bad_sweeps_are_refused_naming_the_value(sweep, message):
+    with pytest.raises(ConfigError, match=message):
+        make_config({"sweep": sweep})
+
+
+def test_sweeps_refused_where_they_cannot_mean_anything():
+    with pytest.raises(ConfigError, match="eta has no effect with kl_regularization false"):
+        make_config({"sweep": "eta=0.5,1", "kl_regularization": False})
+    with pytest.raises(ConfigError, match="must be empty for a gym: environment"):
+        make_config({"env": "gym:Swimmer-v5", "sweep": "eta=0.5,1"})
+
+
+def test_each_agent_of_a_sweep_is_the_single_run_of_its_settings():
+    config = tiny_config(sweep=SWEEP)
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
+    carry = trainer.warmup(trainer.init(initial_key(config)))
+    for _ in range(2):  # the first two chunks
+        carry, metrics = trainer.train_chunk(carry)
+    np.testing.assert_array_equal(metrics["training/num_clipped"], [1, 1, 0, 0])
+    assert traces["train_chunk"] == 1
+    for agent in (1, 2):  # eta 2 with clipping; eta 0.5 without
+        alone = config.member_configs()[agent]
+        single = make_train(alone)
+        one = single.warmup(single.init(initial_key(alone)))
+        for _ in range(2):
+            one, single_metrics = single.train_chunk(one)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[agent], b, rtol=1e-4, atol=1e-5),
+                     carry.train_state, one.train_state)
+        np.testing.assert_allclose(metrics["training/critic_loss"][agent],
+                                   single_metrics["training/critic_loss"], rtol=1e-4)
+    kernels = np.asarray(carry.train_state.critic_params["params"]["Dense_1"]["kernel"])
+    assert not np.allclose(kernels[0], kernels[1])  # same seed, another eta: another agent
+
+
+def _sweep_config(tmp_path, name, **overrides):
+    return tiny_config(sweep="k_start/k_end=0.25/0.125,0/0", num_seeds=2, total_steps=1400,
+                       output_dir=str(tmp_path), run_name=name, checkpoint_every=600, **overrides)
+
+
+def test_a_sweep_logs_each_setting_as_a_multi_seed_run_and_loads_its_agents(tmp_path):
+    config = _sweep_config(tmp_path, "sweep")
+    run_dir = runner.new_run_dir(config)
+    summary = runner.train(config, run_dir, progress=False)
+    labels = ["k_start=0.25_k_end=0.125", "k_start=0_k_end=0"]
+    assert list(summary["settings"]) == labels
+    main = read_metrics(run_dir)
+    for label in labels:
+        folder = run_dir / "sweep" / label
+        records = read_metrics(folder)
+        assert [r["env_steps"] for r in records] == [r["env_steps"] for r in main]
+        last = records[-1]
+        seeds = [last["eval/episode_return/seed_0"], last["eval/episode_return/seed_1"]]
+        np.testing.assert_allclose(last["eval/episode_return"], np.mean(seeds), rtol=1e-6)
+        assert last["eval/episode_return"] == main[-1][f"{label}/eval/episode_return"]
+        assert last["wall_s"] == main[-1]["wall_s"]
+        saved = json.loads((folder / "summary.json").read_text())
+        assert saved["eval/episode_return"] == last["eval/episode_return"] and saved["finished"]
+        alone = kdac_jax.make_config(config_file=folder / "config.yaml")
+        assert alone.sweep == "" and alone.num_seeds == 2
+        assert alone.k_start == {labels[0]: 0.25, labels[1]: 0.0}[label]
+        assert (folder / "tb").is_dir()
+    assert [r["training/num_clipped"] for r in read_metrics(run_dir / "sweep" / labels[1])] == [0.0] * len(main)
+    assert not (run_dir / "tb").exists()  # the settings' tb/ hold the curves
+
+    obs = np.full((1, 2), 0.5, np.float32)
+    policy, alone = kdac_jax.load_policy(run_dir / "sweep" / labels[1], seed_index=1)
+    same, _ = checkpoint.load_policy(run_dir, seed_index=1, setting=labels[1])
+    other, _ = checkpoint.load_policy(run_dir, seed_index=1, setting=labels[0])
+    np.testing.assert_array_equal(policy(obs), same(obs))
+    assert not np.allclose(policy(obs), other(obs)) and alone.k_start == 0.0 and alone.sweep == ""
+    with pytest.raises(checkpoint.CheckpointError, match="the sweep's settings are k_start=0.25_k_end"):
+        checkpoint.load_policy(run_dir)
+    with pytest.raises(RunDirError, match="is one setting of the sweep in"):
+        runner.resume_config(run_dir / "sweep" / labels[0], {})
+    with pytest.raises(RunDirError, match="is one setting of the sweep in"):
+        runner.new_run_dir(dataclasses.replace(config, output_dir=str(run_dir / "sweep"),
+                                               run_name=labels[0]))
+
+
+def test_an_interrupted_sweep_resumes_to_the_same_logs(tmp_path):
+    whole = _sweep_config(tmp_path, "whole")
+    runner.train(whole, runner.new_run_dir(whole), progress=False)
+    cut = _sweep_config(tmp_path, "cut")
+    run_dir = runner.new_run_dir(cut)
+    runner.train(cut, run_dir, progress=False, max_chunks=4)  # saved at 600 and 1000
+    # as if killed after logging 800 and 1000 but before saving 1000: the resume goes back to 600
+    shutil.rmtree(checkpoint.checkpoint_dir(run_dir) / "1000")
+    runner.train(runner.resume_config(run_dir, {}), run_dir, resume=True, progress=False)
+    timing = ("wall_s", "training/sps", "training/updates_per_s", "training/compile_s")
+    strip = lambda records: [{k: v for k, v in r.items() if not k.endswith(timing)} for r in records]
+    for label in ("k_start=0.25_k_end=0.125", "k_start=0_k_end=0"):
+        assert strip(read_metrics(run_dir / "sweep" / label)) == strip(
+            read_metrics(tmp_path / "whole" / "sweep" / label))
+    with pytest.raises(checkpoint.CheckpointError, match=r"sweep \('k_start/k_end=0.25/0.125,0/0' -> 'eta=1,2'\)"):
+        runner.resume_config(run_dir, {"sweep": "eta=1,2"})
