@@ -3,6 +3,7 @@ validated once (before anything is compiled) with errors that name the field and
 
 import ast
 import dataclasses
+import importlib.util
 import inspect
 import math
 import pathlib
@@ -148,6 +149,9 @@ class KDACConfig:
     """Folder under which each run gets its own directory."""
     run_name: str = ""
     """Name of this run's directory; empty means `<env>-s<seed>-<timestamp>`."""
+    wandb_project: str = ""
+    """Weights & Biases project to log every record to as well (needs the `wandb` extra); a
+    resumed run continues the same W&B run; empty: off."""
 
     @property
     def host_env(self) -> bool:
@@ -309,6 +313,8 @@ class KDACConfig:
              "compilation_cache_dir", "must be a directory, or a path where one can be made")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
+        need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,
+             "wandb_project", "needs the wandb package: pip install -e '.[wandb]' (or leave it empty)")
         if self.sweep.strip():
             self._validate_sweep()
         return self

@@ -180,8 +180,11 @@ def _draw_local(env: str, obs):
 
 
 def save_video(frames: list, path, fps: int = 20) -> pathlib.Path:
-    """Writes `frames` as a GIF (always available) or an MP4 (needs imageio-ffmpeg)."""
-    import imageio.v2 as imageio
+    """Writes `frames` as a GIF or an MP4 (needs imageio-ffmpeg too)."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        raise ValueError("saving a video needs imageio: pip install -e '.[notebooks]'") from None
 
     path = pathlib.Path(path)
     if path.suffix.lower() not in (".gif", ".mp4"):

@@ -47,6 +47,34 @@ class MetricsLog:
             self._tb.close()
 
 
+class WandbLog:
+    """The same records sent to a Weights & Biases run (`wandb_project`), keyed by env step. The run
+    id is kept in the run dir's `wandb_id`, so that a resumed run continues the same W&B run
+    (W&B drops the records a resume writes again, at steps it already holds)."""
+
+    ID_FILE = "wandb_id"
+
+    def __init__(self, run_dir, project: str, config: dict):
+        import wandb
+
+        run_dir = pathlib.Path(run_dir)
+        id_path = run_dir / self.ID_FILE
+        run_id = id_path.read_text().strip() if id_path.is_file() else None
+        self._run = wandb.init(project=project, name=run_dir.name, dir=str(run_dir), config=config,
+                               id=run_id, resume="allow")
+        if run_id is None:
+            tmp = id_path.with_name(id_path.name + ".tmp")
+            tmp.write_text(self._run.id)
+            os.replace(tmp, id_path)
+
+    def write(self, record: dict) -> None:
+        self._run.log({k: v for k, v in record.items() if k != "env_steps" and v is not None},
+                      step=record["env_steps"])
+
+    def close(self):
+        self._run.finish()
+
+
 def read_metrics(run_dir, on_bad_line=None) -> list[dict]:
     """The records of a run's metrics.jsonl, in order: JSON objects with an integer `env_steps`.
 

@@ -5,6 +5,7 @@ a resumed run repeats exactly what an uninterrupted one does.
 """
 
 import concurrent.futures
+import dataclasses
 import json
 import os
 import pathlib
@@ -20,10 +21,10 @@ from tqdm import tqdm
 
 from kdac_jax import checkpoint
 from kdac_jax import config as config_lib
-from kdac_jax.metrics_log import MetricsLog, read_metrics
+from kdac_jax.metrics_log import MetricsLog, WandbLog, read_metrics
+from kdac_jax.records import SettingLogs, by_setting
 from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_config,
-                              setting_dirs, summarize, write_atomic, write_setting_dirs,
-                              write_summary)
+                              summarize, write_atomic, write_setting_dirs, write_summary)
 from kdac_jax.trainer import abstract_like, eval_key, initial_key, make_train
 
 __all__ = ["NonFiniteError", "RunDirError", "Stopped", "finished_at", "final_line", "new_run_dir",
@@ -54,72 +55,6 @@ def _crossed(before: int, after: int, every: int) -> bool:
     return after // every > before // every
 
 
-def _over_seeds(metrics: dict, num_seeds: int) -> dict:
-    """With several seeds: the mean under each key, plus `<key>/seeds_std` and `<key>/seed_<i>`."""
-    if num_seeds == 1:
-        return metrics
-    out = {}
-    for key, values in metrics.items():
-        values = np.asarray(values, np.float64)
-        finite = values[np.isfinite(values)]
-        out[key] = finite.mean() if finite.size else np.nan
-        out[f"{key}/seeds_std"] = finite.std() if finite.size else np.nan
-        out.update({f"{key}/seed_{i}": v for i, v in enumerate(values)})
-    return out
-
-
-def _by_setting(metrics: dict, config) -> dict:
-    """A chunk's metrics over its agents: `_over_seeds`; for a sweep, each setting's under
-    `<setting>/` (agents m of setting j are j * num_seeds ... (j + 1) * num_seeds - 1)."""
-    if not config.sweep.strip():
-        return _over_seeds(metrics, config.num_seeds)
-    seeds, out = config.num_seeds, {}
-    for j, setting in enumerate(config.sweep_settings()):
-        part = {k: np.reshape(v, -1)[j * seeds:(j + 1) * seeds] for k, v in metrics.items()}
-        part = part if seeds > 1 else {k: v[0] for k, v in part.items()}
-        label = config_lib.setting_label(setting)
-        out.update({f"{label}/{k}": v for k, v in _over_seeds(part, seeds).items()})
-    return out
-
-
-def setting_part(record: dict, label: str, labels) -> dict:
-    """One sweep setting's part of a record: its `<label>/` keys unprefixed, plus the keys that
-    belong to no setting (env_steps, wall_s, throughput)."""
-    prefixes = tuple(f"{other}/" for other in labels)
-    return {(k[len(label) + 1:] if k.startswith(f"{label}/") else k): v for k, v in record.items()
-            if k.startswith(f"{label}/") or not k.startswith(prefixes)}
-
-
-class _SettingLogs:
-    """A sweep's per-setting logs (sweep/<setting>/metrics.jsonl and tb/), each a num_seeds run's."""
-
-    def __init__(self, run_dir, config, earlier: list[dict], resume: bool):
-        # a resume records its config once its first chunk trained, as the sweep's config.yaml
-        self.dirs = setting_dirs(run_dir, config) if resume else write_setting_dirs(run_dir, config)
-        for label, path in self.dirs.items():
-            path.mkdir(parents=True, exist_ok=True)  # what the kept part of the sweep's log says
-            write_atomic(path / "metrics.jsonl", "".join(
-                json.dumps(setting_part(r, label, self.dirs)) + "\n" for r in earlier))
-        self.logs = {label: MetricsLog(path) for label, path in self.dirs.items()}
-
-    def write(self, env_steps: int, metrics: dict) -> None:
-        for label, log in self.logs.items():
-            log.write(env_steps, setting_part(metrics, label, self.logs))
-
-    def summaries(self, records: list[dict], env_steps: int, finished: bool) -> dict:
-        out = {}
-        for label, path in self.dirs.items():
-            part = [setting_part(r, label, self.dirs) for r in records]
-            out[label] = summarize(path, part, env_steps, finished)
-            if finished:
-                write_summary(path, out[label])
-        return out
-
-    def close(self):
-        for log in self.logs.values():
-            log.close()
-
-
 def train(config, run_dir, resume: bool = False, progress: bool = True, max_chunks: int | None = None,
           on_record=None, exit_at_once: bool = False):
     """Runs (or resumes) training in `run_dir`; returns the final summary dict.
@@ -143,21 +78,23 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
         release(run_dir)
 
 
-def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
-    if config.compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
-    start = time.time()
-    if config.end_env_steps != config.total_steps:
-        _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
-             f"(whole vectorised steps of num_envs={config.num_envs})")
-    for setting in config.sweep_settings():
-        alone = config.setting_config(setting)
-        unclipped = alone.unclipped_from()
-        if unclipped is not None:
-            _say(f"warning: k_end={alone.k_end} with num_quantiles={config.num_quantiles} clips no "
-                 f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on"
-                 f"{f' (sweep setting {config_lib.setting_label(setting)})' if setting else ''}; "
-                 "at N = 25 the ant preset did not learn where N = 100 did (docs/RESULTS.md)")
+@dataclasses.dataclass
+class _Ready:
+    """What `_prepare` hands the loop: the carry to train from, the compiled programs, the chunk
+    lengths still to run and the kept log records of earlier segments."""
+
+    carry: object
+    chunks: dict
+    evaluate: object
+    lengths: list[int]
+    earlier: list[dict]
+    resumed: bool
+    compile_s: float
+
+
+def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
+    """Setup: builds the jitted functions, restores the newest good checkpoint (resume) or runs the
+    warmup, and compiles every chunk length and the evaluation ahead of time."""
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)
@@ -187,81 +124,135 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
         while not all(f.done() for f in pending):  # short waits, not one C call: a signal gets in
             concurrent.futures.wait(pending, timeout=0.2)
         chunks = {n: future.result() for n, future in compiling.items()}
-        evaluate = evaluate_compiled.result()
         carry = carry if warmed is None else warmed.result()
     compile_s = time.time() - start  # warmup (or restore) included
     _say(f"compiled in {compile_s:.1f} s")
+    return _Ready(carry=carry, chunks=chunks, evaluate=evaluate_compiled.result(), lengths=lengths,
+                  earlier=earlier, resumed=resume, compile_s=compile_s)
+
+
+class _Sinks:
+    """Where each chunk's record goes: the run's metrics.jsonl (and tb/), a sweep's per-setting
+    logs, the caller's `on_record`, and the progress bar or one plain line per chunk."""
+
+    def __init__(self, config, run_dir, ready: _Ready, progress: bool, on_record):
+        self.config, self.run_dir, self.on_record = config, run_dir, on_record
+        sweep = bool(config.sweep.strip())
+        self.log = MetricsLog(run_dir, tensorboard=not sweep)  # a sweep's settings have their own tb/
+        self.settings = SettingLogs(run_dir, config, ready.earlier, ready.resumed) if sweep else None
+        self.wandb = (WandbLog(run_dir, config.wandb_project, config_lib.to_dict(config))
+                      if config.wandb_project else None)
+        self.start_steps = int(np.max(ready.carry.env_steps))
+        self.loop_start, self.last_eval = time.time(), None
+        self.bar = tqdm(total=config.end_env_steps, initial=self.start_steps, unit="step",
+                        dynamic_ncols=True, desc=run_dir.name,
+                        disable=not (progress and sys.stderr.isatty()))
+
+    def record(self, env_steps: int, steps_done: int, metrics: dict) -> dict:
+        record = self.log.write(env_steps, metrics)
+        if self.settings is not None:
+            self.settings.write(env_steps, metrics)
+        if self.wandb is not None:
+            self.wandb.write(record)
+        if self.on_record is not None:
+            self.on_record(record)
+        self.last_eval = _eval_text(metrics) or self.last_eval
+        if self.bar.disable:
+            rate = (env_steps - self.start_steps) / (time.time() - self.loop_start)
+            _say(_progress_line(self.run_dir.name, env_steps, self.config.end_env_steps, metrics,
+                                self.last_eval, rate))
+        self.bar.update(steps_done)
+        self.bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
+                             ups=f"{metrics['training/updates_per_s']:.0f}",
+                             eval=self.last_eval or "-")
+        return record
+
+    def summary(self, records: list[dict], env_steps: int) -> dict:
+        """The run's summary (written, with each setting's, once the run has finished)."""
+        summary = summarize(self.run_dir, records, env_steps,
+                            finished=env_steps >= self.config.end_env_steps)
+        if self.settings is not None:
+            summary["settings"] = self.settings.summaries(records, env_steps, summary["finished"])
+        if summary["finished"]:
+            write_summary(self.run_dir, summary)
+        return summary
+
+    def close(self):
+        self.bar.close()
+        self.log.close()
+        if self.settings is not None:
+            self.settings.close()
+        if self.wandb is not None:
+            self.wandb.close()
+
+
+def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
+    if config.compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
+    start = time.time()
+    _warn_about(config)
+    ready = _prepare(config, run_dir, resume, start)
     stop.training = True
     checkpointer = checkpoint.Checkpointer(run_dir, config)
-    sweep = bool(config.sweep.strip())
-    log = MetricsLog(run_dir, tensorboard=not sweep)  # a sweep's settings have their own tb/
-    settings = _SettingLogs(run_dir, config, earlier, resume) if sweep else None
-
-    end_steps = config.end_env_steps
+    sinks = _Sinks(config, run_dir, ready, progress, on_record)
+    carry, earlier, end_steps = ready.carry, ready.earlier, config.end_env_steps
     env_steps = int(np.max(carry.env_steps))
-    start_steps, loop_start = env_steps, time.time()
-    bar = tqdm(total=end_steps, initial=env_steps, unit="step", dynamic_ncols=True,
-               desc=run_dir.name, disable=not (progress and sys.stderr.isatty()))
-    saved_at = env_steps if resume else None  # env step of the newest checkpoint on disk
+    saved_at = env_steps if ready.resumed else None  # env step of the newest checkpoint on disk
     # wall_s and compile_s of a record count the whole run: earlier segments (before a resume) too
     wall_offset = (earlier[-1].get("wall_s") or 0.0) if earlier else 0.0
     compile_offset = (earlier[-1].get("training/compile_s") or 0.0) if earlier else 0.0
-    records, last_eval = list(earlier), None
+    records = list(earlier)
     try:
-        for length in lengths:
+        for length in ready.lengths:
             if (max_chunks is not None and len(records) - len(earlier) >= max_chunks) or stop.signum:
                 break
             t = time.time()
-            carry, metrics = chunks[length](carry)
+            carry, metrics = ready.chunks[length](carry)
             metrics = jax.device_get(metrics)
             elapsed = time.time() - t
             before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
             _check_finite(metrics, env_steps, saved_at)
-            if resume and len(records) == len(earlier):  # the resumed config trains: record it
+            if ready.resumed and len(records) == len(earlier):  # the resumed config trains: record it
                 write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
                 write_setting_dirs(run_dir, config)
             if _crossed(before, env_steps, config.eval_every) or env_steps >= end_steps:
-                metrics.update(jax.device_get(evaluate(carry, eval_key(config, env_steps))))
-            metrics = _by_setting(metrics, config)
-            last_eval = _eval_text(metrics) or last_eval
+                metrics.update(jax.device_get(ready.evaluate(carry, eval_key(config, env_steps))))
+            metrics = by_setting(metrics, config)
             agents = config.num_members  # throughput of all agents together
             metrics["training/sps"] = agents * length * config.num_envs / elapsed
             metrics["training/updates_per_s"] = agents * length * config.updates_per_env_step / elapsed
-            metrics["training/compile_s"] = compile_offset + compile_s
+            metrics["training/compile_s"] = compile_offset + ready.compile_s
             metrics["wall_s"] = wall_offset + time.time() - start
-            records.append(log.write(env_steps, metrics))
-            if settings is not None:
-                settings.write(env_steps, metrics)
-            if on_record is not None:
-                on_record(records[-1])
+            records.append(sinks.record(env_steps, env_steps - before, metrics))
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
-            if bar.disable:
-                _say(_progress_line(run_dir.name, env_steps, end_steps, metrics, last_eval,
-                                    (env_steps - start_steps) / (time.time() - loop_start)))
-            bar.update(env_steps - before)
-            bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
-                            ups=f"{metrics['training/updates_per_s']:.0f}", eval=last_eval or "-")
         if saved_at != env_steps:  # stopped early (a signal, max_chunks): keep where it got to
             saved_at = checkpointer.save(carry)
     except OSError as err:  # the disk filled up, the folder went away: what is on disk stays valid
         raise RunDirError(f"cannot write to run directory {str(run_dir)!r}: {err.strerror or err}; "
                           f"{_kept(saved_at)}") from err
     finally:
-        bar.close()
-        log.close()
-        if settings is not None:
-            settings.close()
+        sinks.close()
         checkpointer.close()
     if stop.signum:
         _say(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}")
         raise Stopped(stop.signum)
-    summary = summarize(run_dir, records, env_steps, finished=env_steps >= end_steps)
-    if settings is not None:
-        summary["settings"] = settings.summaries(records, env_steps, summary["finished"])
-    if summary["finished"]:
-        write_summary(run_dir, summary)
-    return summary
+    return sinks.summary(records, env_steps)
+
+
+def _warn_about(config) -> None:
+    """What a user should know before a run starts: rounded step counts, a K of 0 by rounding."""
+    if config.end_env_steps != config.total_steps:
+        _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
+             f"(whole vectorised steps of num_envs={config.num_envs})")
+    for setting in config.sweep_settings():
+        alone = config.setting_config(setting)
+        unclipped = alone.unclipped_from()
+        if unclipped is not None:
+            _say(f"warning: k_end={alone.k_end} with num_quantiles={config.num_quantiles} clips no "
+                 f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on"
+                 f"{f' (sweep setting {config_lib.setting_label(setting)})' if setting else ''}; "
+                 "at N = 25 the ant preset did not learn where N = 100 did (docs/RESULTS.md)")
 
 
 def _say(line: str) -> None:

@@ -45,5 +45,6 @@ def test_extras_name_what_the_readme_tells_users_to_install():
     extras = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     readme = (root / "README.md").read_text()
     assert any(dep.startswith("tensorboard>=") for dep in extras["viz"])  # the viewer, not only tensorboardX
-    for extra in ("viz", "gym"):
+    assert any(dep.startswith("wandb>=") for dep in extras["wandb"])
+    for extra in ("viz", "gym", "wandb"):
         assert f'".[{extra}]"' in readme
