@@ -92,3 +92,14 @@ def set_overrides(items: list[str]) -> dict:
             raise ConfigError(f"--set {item!r} must look like FIELD=VALUE")
         overrides[name] = parse_value(name, text)
     return overrides
+
+
+def steady_chunks(chunk, carry, seconds: float):
+    """Runs `chunk` (donating its carry) once to settle allocations, then again for at least
+    `seconds` and two calls; returns (carry, last metrics, timed calls, their wall seconds)."""
+    carry, metrics = block(chunk(carry))
+    calls, t = 0, time.perf_counter()
+    while calls < 2 or time.perf_counter() - t < seconds:
+        carry, metrics = block(chunk(carry))
+        calls += 1
+    return carry, metrics, calls, time.perf_counter() - t

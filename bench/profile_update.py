@@ -17,7 +17,8 @@ import time
 
 import jax
 
-from common import add_set_argument, block, set_overrides, timed_compile, write_results
+from common import (add_set_argument, block, set_overrides, steady_chunks, timed_compile,
+                    write_results)
 from kdac_jax.config import make_config
 from kdac_jax.trainer import make_train
 
@@ -104,13 +105,9 @@ def main():
     carry = block(warmup(carry))
     setup["warmup_run_s"] = time.perf_counter() - t
     chunk, compile_s = timed_compile(trainer.train_chunk, carry)
-    carry, _ = block(chunk(carry))
-    chunks, t = 0, time.perf_counter()
-    while chunks < 2 or time.perf_counter() - t < args.seconds:
-        carry, _ = block(chunk(carry))
-        chunks += 1
+    carry, _, chunks, run_s = steady_chunks(chunk, carry, args.seconds)
     updates_per_chunk = config.chunk_env_steps * config.updates_per_env_step
-    updates_per_s = chunks * updates_per_chunk / (time.perf_counter() - t)
+    updates_per_s = chunks * updates_per_chunk / run_s
 
     trace_dir = pathlib.Path(args.trace_dir or tempfile.mkdtemp(prefix="kdac_trace_"))
     with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):

@@ -11,7 +11,8 @@ import time
 import jax
 import jax.numpy as jnp
 
-from common import block, peak_memory_bytes, shim_device_put_replicated, timed_compile, write_results
+from common import (block, peak_memory_bytes, shim_device_put_replicated, steady_chunks, timed_compile,
+                    write_results)
 from kdac_jax.config import make_config
 from kdac_jax.trainer import make_train
 
@@ -28,12 +29,7 @@ def kdac(args) -> dict:
     carry = block(trainer.warmup(trainer.init(jax.random.PRNGKey(0))))
     warmup_s = time.perf_counter() - t
     chunk, compile_s = timed_compile(trainer.train_chunk, carry)
-    carry, _ = block(chunk(carry))  # first run (allocations)
-    chunks, t = 0, time.perf_counter()
-    while chunks < 2 or time.perf_counter() - t < args.seconds:
-        carry, metrics = block(chunk(carry))
-        chunks += 1
-    run_s = time.perf_counter() - t
+    carry, metrics, chunks, run_s = steady_chunks(chunk, carry, args.seconds)
     vec_steps = chunks * config.chunk_env_steps
     return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,
             "updates_per_env_step": config.updates_per_env_step, "batch_size": args.batch_size,

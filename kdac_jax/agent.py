@@ -1,6 +1,6 @@
-"""The env-independent agent of a run: its carry, the learning steps (act, store, learn, the K
-schedule), chunk metrics and keys, shared by the MJX trainer (`kdac_jax.trainer`) and the host-env
-trainer (`kdac_jax.host_trainer`); the host trainer never imports the MJX one.
+"""The env-independent agent of a run: its carry, the `Agent` (act, store, learn, the K schedule),
+chunk metrics and keys, shared by the MJX trainer (`kdac_jax.mjx_trainer`) and the host-env
+trainer (`kdac_jax.host_trainer`), neither of which imports the other (`kdac_jax.trainer` picks one).
 """
 
 import dataclasses
@@ -69,8 +69,9 @@ class Trainer:
 
 
 @dataclasses.dataclass(frozen=True)
-class LearningSteps:
-    """The env-independent pieces of a training step, shared by the MJX and the host trainers.
+class Agent:
+    """The env-independent agent, shared by the MJX and the host trainers: how it acts, stores,
+    learns, and which K of eq. 23 it clips at each step count.
 
     - `init(key, learner_key, env_state) -> carry`: fresh networks (from `learner_key`) and an
       empty buffer; `key` becomes the carry's key;
@@ -94,7 +95,7 @@ class LearningSteps:
     clipped_at: Callable
 
 
-def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
+def make_agent(config, learner: Learner, mesh=None) -> Agent:
     action_size = learner.action_size
 
     def clipped_at(env_steps, hparams: Hyperparams):
@@ -148,7 +149,7 @@ def make_learning_steps(config, learner: Learner, mesh=None) -> LearningSteps:
         metrics["num_clipped"] = num_clipped
         return carry.replace(train_state=train_state), metrics
 
-    return LearningSteps(init=init, random_action=random_action, act=act, store=store,
+    return Agent(init=init, random_action=random_action, act=act, store=store,
                          learn=learn, clipped_at=clipped_at)
 
 

@@ -15,10 +15,7 @@ from absl import logging as absl_logging
 
 from kdac_jax import config as config_lib
 
-# Fields that define what the saved state means: a resume must not change them.
-STATE_FIELDS = ("env", "backend", "num_envs", "episode_length", "seed", "num_seeds", "sweep", "actor_hidden",
-                "critic_hidden", "num_quantiles", "actor_layer_norm", "critic_layer_norm",
-                "buffer_size", "checkpoint_buffer")
+STATE_FIELDS = config_lib.state_fields()  # what the saved state means: a resume keeps them
 
 
 class CheckpointError(RuntimeError):

@@ -44,43 +44,48 @@ def _yaml_load(text: str):
     return yaml.load(text, Loader=_Loader)
 
 
+def _state(default):
+    """A field that defines what a run's saved state means: a resume must not change it."""
+    return dataclasses.field(default=default, metadata={"state": True})
+
+
 @dataclasses.dataclass(frozen=True)
 class KDACConfig:
     """Every knob of a KDAC run. Defaults are the paper's (Tables II and III, ant preset)."""
 
-    env: str = "ant"
+    env: str = _state("ant")
     """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), `point_mass`, or
     gym:<id> for a gymnasium env stepped on the host (gym:HalfCheetah-v5, gym:BipedalWalker-v3...)."""
-    backend: str = "mjx"
+    backend: str = _state("mjx")
     """Physics backend for brax environments (mjx, generalized, positional, spring)."""
-    num_envs: int = 64
+    num_envs: int = _state(64)
     """Environments stepped in parallel."""
     total_steps: int = 1_000_000
     """Environment steps (transitions) of the run, warmup included: T of eq. 23."""
-    episode_length: int = 1000
+    episode_length: int = _state(1000)
     """Time limit; reaching it truncates (bootstraps), it does not terminate."""
-    seed: int = 0
+    seed: int = _state(0)
     """Seed of every random draw of the run."""
     num_devices: int = 0
     """Local devices to shard environments, replay and each batch across; 0 means all of them."""
-    num_seeds: int = 1
+    num_seeds: int = _state(1)
     """Independent agents trained side by side (vmapped) in one program; agent i uses seed + i."""
-    sweep: str = ""
+    sweep: str = _state("")
     """Settings that differ between the agents of one program, each crossed with num_seeds seeds:
     space-separated axes `name=v1,v2`, crossed with each other, or `name/name=v1/v1,v2/v2` for
     names that change together; names among k_start, k_end, eta. E.g. `k_start/k_end=0.1/0.01,0/0`
     trains KDAC and its no-clip ablation as one program; each setting logs to
     <run dir>/sweep/<setting>/ as a num_seeds run would."""
 
-    actor_hidden: tuple[int, ...] = (256, 256)
+    actor_hidden: tuple[int, ...] = _state((256, 256))
     """Hidden layer widths of the actor MLP."""
-    critic_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = _state((256, 256))
     """Hidden layer widths of the quantile critic MLP."""
-    num_quantiles: int = 200
+    num_quantiles: int = _state(200)
     """N, quantile locations output by the critic."""
-    actor_layer_norm: bool = False
+    actor_layer_norm: bool = _state(False)
     """LayerNorm before each hidden ReLU of the actor (not in the paper)."""
-    critic_layer_norm: bool = False
+    critic_layer_norm: bool = _state(False)
     """LayerNorm before each hidden ReLU of the critic (not in the paper)."""
 
     actor_lr: float = 3e-4
@@ -93,7 +98,7 @@ class KDACConfig:
     """gamma."""
     target_smoothing: float = 0.005
     """xi, Polyak rate of both target networks after every gradient step."""
-    buffer_size: int = 1_000_000
+    buffer_size: int = _state(1_000_000)
     """Replay capacity in transitions."""
     warmup_steps: int = 10_000
     """Transitions collected with uniform random actions before the first gradient step."""
@@ -140,7 +145,7 @@ class KDACConfig:
     """Environment steps between checkpoints (rounded to whole chunks); one is also saved at the end."""
     keep_checkpoints: int = 3
     """Newest checkpoints kept on disk."""
-    checkpoint_buffer: bool = True
+    checkpoint_buffer: bool = _state(True)
     """Include the replay buffer in checkpoints (needed for an exact resume)."""
     compilation_cache_dir: str = ""
     """Folder for JAX's persistent compilation cache: a later run of the same shapes and settings
@@ -363,6 +368,11 @@ def _check_types(config: KDACConfig) -> None:
 
 def _type_name(hint) -> str:
     return "list of int" if hint == tuple[int, ...] else hint.__name__
+
+
+def state_fields() -> tuple[str, ...]:
+    """The fields a resume must keep (declared with `_state`): env, shapes, seeds, buffer..."""
+    return tuple(f.name for f in dataclasses.fields(KDACConfig) if f.metadata.get("state"))
 
 
 def field_names() -> list[str]:

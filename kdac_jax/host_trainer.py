@@ -16,18 +16,18 @@ from kdac_jax.host_envs import HostVectorEnv
 from kdac_jax.learner import make_learner
 from kdac_jax.replay_buffer import Transition
 from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace,
-                            make_learning_steps, member_hyperparams)
+                            make_agent, member_hyperparams)
 
 EVAL_SEED_OFFSET = 10_000  # evaluation envs draw their resets apart from the training envs'
 
 
 def make_host_train(config, on_trace=ignore_trace) -> Trainer:
-    """`make_train` for a `gym:` env: the same Trainer interface (see `kdac_jax.trainer`)."""
+    """`make_train` for a `gym:` env: the same Trainer interface (see `kdac_jax.mjx_trainer`)."""
     venv = HostVectorEnv(config.env, config.num_envs, config.episode_length, config.seed)
     eval_venv = HostVectorEnv(config.env, config.eval_episodes, config.episode_length,
                               config.seed + EVAL_SEED_OFFSET)
     learner = make_learner(config, venv.obs_size, venv.action_size)
-    steps = make_learning_steps(config, learner)
+    agent = make_agent(config, learner)
     hparams = member_hyperparams(config)  # one agent: a gym: env takes no sweep
 
     def counted(name, fn):
@@ -36,10 +36,10 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
             return fn(*args)
         return traced
 
-    random_action = jax.jit(steps.random_action)
-    store = jax.jit(steps.store, donate_argnums=0)
-    act = jax.jit(counted("act", steps.act))
-    learn = jax.jit(counted("train_chunk", lambda carry, key: steps.learn(carry, key, hparams)),
+    random_action = jax.jit(agent.random_action)
+    store = jax.jit(agent.store, donate_argnums=0)
+    act = jax.jit(counted("act", agent.act))
+    learn = jax.jit(counted("train_chunk", lambda carry, key: agent.learn(carry, key, hparams)),
                     donate_argnums=0)
     summarize = jax.jit(chunk_metrics)
 
@@ -52,7 +52,7 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     def init(key) -> TrainingCarry:
         key, learner_key, _ = jax.random.split(key, 3)
         venv.reset(config.seed)
-        return jax.jit(steps.init)(key, learner_key, None)
+        return jax.jit(agent.init)(key, learner_key, None)
 
     def warmup(carry: TrainingCarry) -> TrainingCarry:
         on_trace("warmup")
@@ -88,14 +88,14 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
         transition = Transition(obs=rows(obs_size), action=rows(action_size), reward=rows(),
                                 next_obs=rows(obs_size), terminated=rows())
         act_compiled = act.lower(carry, transition.obs).compile()
-        update_key = jax.eval_shape(steps.act, carry, transition.obs)[2]
+        update_key = jax.eval_shape(agent.act, carry, transition.obs)[2]
         learn_compiled = learn.lower(carry, update_key).compile()
         return lambda c: run_chunk(c, act_compiled, learn_compiled, num_env_steps)
 
     def evaluate(carry: TrainingCarry, key):
         """`eval_episodes` deterministic episodes in parallel, scored as the MJX evaluator does."""
         ts = carry.train_state
-        num_clipped = steps.clipped_at(carry.env_steps, hparams)
+        num_clipped = agent.clipped_at(carry.env_steps, hparams)
         obs = eval_venv.reset(int(jax.random.randint(key, (), 0, 2**31 - 1)))
         shape = (config.episode_length, config.eval_episodes)
         rewards, alive_steps, q = np.zeros(shape), np.zeros(shape), np.zeros(shape)

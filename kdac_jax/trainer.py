@@ -1,127 +1,18 @@
-"""The fused trainer: env stepping, replay insertion, sampling, updates and the K schedule under one
-`jax.jit` + `lax.scan` per chunk, with the whole run state in one named, donated carry.
-
-training_chunk -> env_step (act with the target actor, store, then `updates_per_env_step` x sgd_step)
+"""`make_train(config)`: the jitted functions of a run (`agent.Trainer`), from the trainer its env
+kind needs: the fused MJX chunk (`kdac_jax.mjx_trainer`) for JAX envs, the host loop around the same
+jitted agent (`kdac_jax.host_trainer`) for `gym:` envs. The one place the two meet.
 """
 
-import dataclasses
+from kdac_jax.agent import Trainer, TrainingCarry, abstract_like, eval_key, ignore_trace, initial_key
+from kdac_jax.host_trainer import make_host_train
+from kdac_jax.mjx_trainer import make_mjx_train
 
-import jax
-
-from kdac_jax.agent import (LearningSteps, Trainer, TrainingCarry, abstract_like, chunk_metrics,
-                            eval_key, ignore_trace, initial_key, make_learning_steps,
-                            member_hyperparams)
-from kdac_jax.envs import make_vector_env
-from kdac_jax.evaluation import make_evaluator
-from kdac_jax.learner import make_learner
-from kdac_jax.sharding import carry_shardings, make_mesh, replicated, resolve_num_devices
-
-__all__ = ["LearningSteps", "Trainer", "TrainingCarry", "abstract_like", "chunk_metrics",
-           "eval_key", "initial_key", "make_learning_steps", "make_train"]
+__all__ = ["Trainer", "TrainingCarry", "abstract_like", "eval_key", "initial_key", "make_train"]
 
 
 def make_train(config, on_trace=ignore_trace) -> Trainer:
-    """Builds the jitted functions of a run.
-
-    - `init(key) -> carry`: fresh networks, empty buffer, reset envs;
-    - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
-    - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
-      followed by `config.updates_per_env_step` gradient steps; the carry is donated;
-      `compile_chunk(carry, num_env_steps=config.chunk_env_steps)` returns the chunk of that many
-      vectorised steps compiled ahead of time (a shorter one ends a run, `config.chunk_lengths`);
-    - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
-      critic's Q_clip at the visited state-actions against the discounted returns obtained;
-      `compile_evaluate(carry, key)` returns it compiled ahead of time.
-    The `compile_*` functions take concrete or abstract (`jax.ShapeDtypeStruct`) arguments, so they
-    can run in threads while the warmup runs (`kdac_jax.runner`).
-    `on_trace(name)` is called whenever `warmup`, `train_chunk` or `evaluate` is traced, that is
-    compiled (tests count these to assert that a run compiles each once).
-
-    With M = `config.num_members` > 1 agents (seeds, and the settings of `config.sweep`) each
-    function maps over a leading agent axis of the carry, the keys (`initial_key`) and the
-    metrics; agent m trains with its own `Hyperparams` (k_start, k_end, eta), baked into the
-    program as constants along that axis. With several devices the carry is sharded across them
-    (`kdac_jax.sharding`); the functions are the same. A `gym:` env is stepped on the host
-    (`kdac_jax.host_trainer`) around the same jitted learning step.
-    """
-    if config.host_env:
-        from kdac_jax.host_trainer import make_host_train
-        return make_host_train(config, on_trace)
-    num_devices = resolve_num_devices(config)
-    mesh = make_mesh(num_devices) if num_devices > 1 else None
-    venv = make_vector_env(config)
-    eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
-    learner = make_learner(config, venv.obs_size, venv.action_size)
-    evaluate_params = make_evaluator(eval_venv, learner.policy, learner.q_clip, config.discount)
-    steps = make_learning_steps(config, learner, mesh)
-    hparams = member_hyperparams(config)
-    many = config.num_members > 1
-
-    def init(key) -> TrainingCarry:
-        key, learner_key, env_key = jax.random.split(key, 3)
-        return steps.init(key, learner_key, venv.reset(env_key))
-
-    def collect(carry: TrainingCarry, action) -> tuple[TrainingCarry, object, object]:
-        with jax.named_scope("env_step"):
-            env_state, transition, stats = venv.step(carry.env_state, action)
-        return carry.replace(env_state=env_state), transition, stats
-
-    def warmup(carry: TrainingCarry) -> TrainingCarry:
-        on_trace("warmup")
-
-        def random_step(carry, _):
-            key, action = steps.random_action(carry)
-            carry, transition, _ = collect(carry.replace(key=key), action)
-            return steps.store(carry, transition), None
-
-        carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
-        return carry
-
-    def env_step(carry: TrainingCarry, hp):
-        key, action, update_key = steps.act(carry, carry.env_state.brax_state.obs)
-        carry, transition, stats = collect(carry.replace(key=key), action)
-        carry, metrics = steps.learn(steps.store(carry, transition), update_key, hp)
-        metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
-        return carry, metrics
-
-    def chunk_of(length: int):
-        def agent_chunk(carry: TrainingCarry, hp):
-            carry, per_step = jax.lax.scan(lambda c, _: env_step(c, hp), carry, None, length=length)
-            return carry, chunk_metrics(carry, per_step)
-
-        def train_chunk(carry: TrainingCarry):
-            on_trace("train_chunk")
-            return (jax.vmap(agent_chunk) if many else agent_chunk)(carry, hparams)
-
-        return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
-
-    def agent_evaluate(carry: TrainingCarry, key, hp):
-        return evaluate_params(carry.train_state.actor_params, carry.train_state.critic_params,
-                               steps.clipped_at(carry.env_steps, hp), key)
-
-    def evaluate(carry: TrainingCarry, key):
-        on_trace("evaluate")
-        return (jax.vmap(agent_evaluate) if many else agent_evaluate)(carry, key, hparams)
-
-    if many:  # independent agents side by side in one program: a leading agent axis
-        init, warmup = jax.vmap(init), jax.vmap(warmup)
-    carry_layout, chunk_layout = {}, {}
-    if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
-        shardings = carry_shardings(jax.eval_shape(init, initial_key(config)), mesh)
-        carry_layout = {"out_shardings": shardings}
-        chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
-    train_chunk = chunk_of(config.chunk_env_steps)
-
-    def compile_chunk(carry, num_env_steps: int = config.chunk_env_steps):
-        chunk = train_chunk if num_env_steps == config.chunk_env_steps else chunk_of(num_env_steps)
-        return chunk.lower(carry).compile()
-
-    evaluate = jax.jit(evaluate)
-    return Trainer(init=jax.jit(init, **carry_layout),
-                   warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
-                   train_chunk=train_chunk, compile_chunk=compile_chunk,
-                   evaluate=evaluate,
-                   compile_evaluate=lambda carry, key: evaluate.lower(carry, key).compile(),
-                   learner=learner, venv=venv)
-
-
+    """The run's `Trainer`: see `kdac_jax.mjx_trainer.make_mjx_train` for what each function does
+    (the host trainer offers the same interface). `on_trace(name)` is called whenever one of
+    them is traced (compiled)."""
+    make = make_host_train if config.host_env else make_mjx_train
+    return make(config, on_trace)
