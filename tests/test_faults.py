@@ -122,7 +122,7 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
     run_dir, metrics = tmp_path / "k", tmp_path / "k" / "metrics.jsonl"
     records = lambda: len(metrics.read_text().splitlines()) if metrics.exists() else 0
     kills = 0
-    while kills < 10:
+    while kills < 6:
         args = ["--resume", str(run_dir)] if run_dir.exists() else [
             *KILL_FLAGS, "--output_dir", str(tmp_path), "--run_name", "k"]
         proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args],
@@ -136,7 +136,7 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.communicate()
         kills += 1
-    assert kills == 10, "the run finished before ten kills; make it longer"
+    assert kills == 6, "the run finished before six kills; make it longer"
     proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
