@@ -8,13 +8,12 @@ peak GPU memory. Brax SAC numbers are its own `training/sps` of an epoch after t
 import argparse
 import time
 
-import jax
 import jax.numpy as jnp
 
 from common import (block, peak_memory_bytes, shim_device_put_replicated, steady_chunks, timed_compile,
                     write_results)
 from kdac_jax.config import make_config
-from kdac_jax.trainer import make_train
+from kdac_jax.trainer import initial_key, make_train
 
 
 def kdac(args) -> dict:
@@ -22,22 +21,25 @@ def kdac(args) -> dict:
                      update_ratio=args.updates_per_env_step / args.num_envs,
                      batch_size=args.batch_size, num_quantiles=args.num_quantiles,
                      mc_samples=args.mc_samples, warmup_steps=args.warmup_steps,
-                     log_every=args.chunk_env_steps * args.num_envs, num_devices=args.num_devices)
+                     log_every=args.chunk_env_steps * args.num_envs, num_devices=args.num_devices,
+                     num_seeds=args.num_seeds, sweep=args.sweep)
     config = make_config(overrides)
     t = time.perf_counter()
     trainer = make_train(config)
-    carry = block(trainer.warmup(trainer.init(jax.random.PRNGKey(0))))
+    carry = block(trainer.warmup(trainer.init(initial_key(config))))
     warmup_s = time.perf_counter() - t
     chunk, compile_s = timed_compile(trainer.train_chunk, carry)
     carry, metrics, chunks, run_s = steady_chunks(chunk, carry, args.seconds)
-    vec_steps = chunks * config.chunk_env_steps
+    vec_steps = chunks * config.chunk_env_steps * config.num_members  # of all agents together
     return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,
+            "agents": config.num_members, "num_seeds": args.num_seeds, "sweep": args.sweep,
             "updates_per_env_step": config.updates_per_env_step, "batch_size": args.batch_size,
             "num_quantiles": args.num_quantiles, "mc_samples": args.mc_samples,
             "compile_s": compile_s, "warmup_and_setup_s": warmup_s,
             "env_steps_per_s": vec_steps * args.num_envs / run_s,
             "updates_per_s": vec_steps * config.updates_per_env_step / run_s,
-            "critic_loss_finite": bool(jnp.isfinite(metrics["training/critic_loss"])),
+            "updates_per_s_per_agent": vec_steps * config.updates_per_env_step / run_s / config.num_members,
+            "critic_loss_finite": bool(jnp.all(jnp.isfinite(metrics["training/critic_loss"]))),
             "peak_memory_bytes": peak_memory_bytes()}
 
 
@@ -81,6 +83,8 @@ def main():
     parser.add_argument("--seconds", type=float, default=20.0, help="steady-state timing budget")
     parser.add_argument("--sac_epoch_vec_steps", type=int, default=200)
     parser.add_argument("--num_devices", type=int, default=1, help="devices KDAC shards across")
+    parser.add_argument("--num_seeds", type=int, default=1, help="KDAC agents vmapped in one program")
+    parser.add_argument("--sweep", default="", help="KDAC sweep settings (train.py's --sweep)")
     parser.add_argument("--algos", default="kdac,brax_sac")
     parser.add_argument("--out", default="bench/results/train_throughput.json")
     args = parser.parse_args()

@@ -30,9 +30,12 @@ def test_train_throughput_script_kdac(tmp_path):
     out = tmp_path / "train.json"
     run("train_throughput.py", "--env", "point_mass", "--num_envs", "4", "--updates_per_env_step", "2",
         "--batch_size", "16", "--num_quantiles", "4", "--mc_samples", "2", "--warmup_steps", "64",
-        "--chunk_env_steps", "5", "--seconds", "0.5", "--algos", "kdac", "--out", str(out))
+        "--chunk_env_steps", "5", "--seconds", "0.5", "--algos", "kdac", "--num_seeds", "2",
+        "--sweep", "eta=0.5,1", "--out", str(out))
     row = json.loads(out.read_text())["rows"][0]
     assert row["algo"] == "kdac" and row["updates_per_s"] == row["env_steps_per_s"] / 4 * 2
+    assert row["agents"] == 4
+    assert abs(row["updates_per_s_per_agent"] * 4 - row["updates_per_s"]) < 1e-6 * row["updates_per_s"]
     assert row["critic_loss_finite"] is True
 
 
