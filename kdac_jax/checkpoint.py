@@ -202,7 +202,7 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0, setting: 
 
 def _agent_index(config, seed_index: int, setting: str | None) -> int:
     labels = [config_lib.setting_label(s) for s in config.sweep_settings()]
-    if not config.sweep.strip():
+    if not config.is_sweep:
         if setting is not None:
             raise CheckpointError(f"setting={setting!r} is invalid: the run is not a sweep")
         return seed_index

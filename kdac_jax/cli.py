@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     except jax.errors.JaxRuntimeError as err:
         if "RESOURCE_EXHAUSTED" not in str(err):
             raise
-        agents = f"sweep agents={config.num_members}, " if config.sweep else ""
+        agents = f"sweep agents={config.num_members}, " if config.is_sweep else ""
         return _bad_start(f"error: out of memory for this run (num_envs={config.num_envs}, "
                           f"num_seeds={config.num_seeds}, {agents}buffer_size={config.buffer_size:,}, "
                           f"batch_size={config.batch_size}): {str(err).splitlines()[0]}",

@@ -225,6 +225,11 @@ class KDACConfig:
         return settings
 
     @property
+    def is_sweep(self) -> bool:
+        """Whether `sweep` names any axis (its settings then log to sweep/<setting>/)."""
+        return bool(self.sweep.split())
+
+    @property
     def num_members(self) -> int:
         """Agents of the program: one per sweep setting and seed (the leading axis of its carry)."""
         return len(self.sweep_settings()) * self.num_seeds
@@ -320,7 +325,7 @@ class KDACConfig:
              "must be float32 or bfloat16")
         need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,
              "wandb_project", "needs the wandb package: pip install -e '.[wandb]' (or leave it empty)")
-        if self.sweep.strip():
+        if self.is_sweep:
             self._validate_sweep()
         return self
 

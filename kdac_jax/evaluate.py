@@ -85,7 +85,7 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
         key = keys[0] if len(keys) == 1 else jnp.stack(keys)
     metrics = jax.device_get(trainer.evaluate(carry, key))
     labels = [config_lib.setting_label(s) for s in config.sweep_settings()]
-    names = [f"{f'{label}, ' if config.sweep else ''}seed {i}" for label in labels
+    names = [f"{f'{label}, ' if config.is_sweep else ''}seed {i}" for label in labels
              for i in range(config.num_seeds)]
     agents = [{"agent": names[m], **{k: float(np.reshape(v, -1)[m]) for k, v in metrics.items()}}
               for m in range(config.num_members)]

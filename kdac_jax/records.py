@@ -27,7 +27,7 @@ def _over_seeds(metrics: dict, num_seeds: int) -> dict:
 def by_setting(metrics: dict, config) -> dict:
     """A chunk's metrics over its agents: `_over_seeds`; for a sweep, each setting's under
     `<setting>/` (agents m of setting j are j * num_seeds ... (j + 1) * num_seeds - 1)."""
-    if not config.sweep.strip():
+    if not config.is_sweep:
         return _over_seeds(metrics, config.num_seeds)
     seeds, out = config.num_seeds, {}
     for j, setting in enumerate(config.sweep_settings()):

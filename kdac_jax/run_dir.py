@@ -172,10 +172,10 @@ def part_of_sweep(run_dir) -> None:
 
 def setting_dirs(run_dir, config) -> dict[str, pathlib.Path]:
     """Setting label -> its folder, for a sweep's run dir ({} without a sweep)."""
-    if not config.sweep.strip():
+    if not config.is_sweep:
         return {}
-    return {config_lib.setting_label(s): pathlib.Path(run_dir) / "sweep" / config_lib.setting_label(s)
-            for s in config.sweep_settings()}
+    labels = (config_lib.setting_label(s) for s in config.sweep_settings())
+    return {label: pathlib.Path(run_dir) / "sweep" / label for label in labels}
 
 
 def write_setting_dirs(run_dir, config) -> dict[str, pathlib.Path]:

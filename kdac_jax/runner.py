@@ -137,7 +137,7 @@ class _Sinks:
 
     def __init__(self, config, run_dir, ready: _Ready, progress: bool, on_record):
         self.config, self.run_dir, self.on_record = config, run_dir, on_record
-        sweep = bool(config.sweep.strip())
+        sweep = config.is_sweep
         self.log = MetricsLog(run_dir, tensorboard=not sweep)  # a sweep's settings have their own tb/
         self.settings = SettingLogs(run_dir, config, ready.earlier, ready.resumed) if sweep else None
         self.wandb = (WandbLog(run_dir, config.wandb_project, config_lib.to_dict(config))

@@ -29,7 +29,7 @@ def resolve_num_devices(config) -> int:
                                   f"of the {count} devices used")
         if config.num_members > 1:
             what = f"num_seeds={config.num_seeds}" + (
-                f" with sweep={config.sweep!r} ({config.num_members} agents)" if config.sweep else "")
+                f" with sweep={config.sweep!r} ({config.num_members} agents)" if config.is_sweep else "")
             raise ConfigError(f"{what} is invalid with {count} devices: several agents (seeds, "
                               "sweep settings) run on one device (set num_devices=1)")
     return count
