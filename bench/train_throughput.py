@@ -10,8 +10,8 @@ import time
 
 import jax.numpy as jnp
 
-from common import (block, peak_memory_bytes, shim_device_put_replicated, steady_chunks, timed_compile,
-                    write_results)
+from common import (add_set_argument, block, peak_memory_bytes, set_overrides,
+                    shim_device_put_replicated, steady_chunks, timed_compile, write_results)
 from kdac_jax.config import make_config
 from kdac_jax.trainer import initial_key, make_train
 
@@ -22,7 +22,7 @@ def kdac(args) -> dict:
                      batch_size=args.batch_size, num_quantiles=args.num_quantiles,
                      mc_samples=args.mc_samples, warmup_steps=args.warmup_steps,
                      log_every=args.chunk_env_steps * args.num_envs, num_devices=args.num_devices,
-                     num_seeds=args.num_seeds, sweep=args.sweep)
+                     num_seeds=args.num_seeds, sweep=args.sweep, **set_overrides(args.set))
     config = make_config(overrides)
     t = time.perf_counter()
     trainer = make_train(config)
@@ -34,7 +34,7 @@ def kdac(args) -> dict:
     return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,
             "agents": config.num_members, "num_seeds": args.num_seeds, "sweep": args.sweep,
             "updates_per_env_step": config.updates_per_env_step, "batch_size": args.batch_size,
-            "num_quantiles": args.num_quantiles, "mc_samples": args.mc_samples,
+            "num_quantiles": args.num_quantiles, "mc_samples": args.mc_samples, "set": args.set,
             "compile_s": compile_s, "warmup_and_setup_s": warmup_s,
             "env_steps_per_s": vec_steps * args.num_envs / run_s,
             "updates_per_s": vec_steps * config.updates_per_env_step / run_s,
@@ -86,6 +86,7 @@ def main():
     parser.add_argument("--num_seeds", type=int, default=1, help="KDAC agents vmapped in one program")
     parser.add_argument("--sweep", default="", help="KDAC sweep settings (train.py's --sweep)")
     parser.add_argument("--algos", default="kdac,brax_sac")
+    add_set_argument(parser, "further KDAC config fields, e.g. quantile_head=monotone")
     parser.add_argument("--out", default="bench/results/train_throughput.json")
     args = parser.parse_args()
     rows = []

@@ -2,7 +2,8 @@
 buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what differs is the update.
 
   python bench/update_variants.py --base OLD/kdac_jax/learner.py --out FILE
-Variants: the current learner in float32 and with `target_dtype=bfloat16`, and, with --base, an
+Variants: the current learner in float32, with `target_dtype=bfloat16` and with
+`quantile_head=monotone` (no sorts), and, with --base, an
 earlier `learner.py` (loaded from its file; it must work with this checkout's other modules).
 """
 
@@ -86,6 +87,9 @@ def main():
     variants = {"current_fp32": learner_lib.make_learner(config, args.obs_size, args.action_size),
                 "current_bf16_target": learner_lib.make_learner(
                     dataclasses.replace(config, target_dtype="bfloat16"), args.obs_size,
+                    args.action_size),
+                "monotone_head": learner_lib.make_learner(
+                    dataclasses.replace(config, quantile_head="monotone"), args.obs_size,
                     args.action_size)}
     if args.base:
         spec = importlib.util.spec_from_file_location("base_learner", args.base)

@@ -23,6 +23,8 @@ HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
 SWEEPABLE = ("k_start", "k_end", "eta")
 """Fields a sweep may vary: traced values of the compiled program, so its agents can differ in them."""
+QUANTILE_HEADS = ("free", "monotone")
+"""Critic output layers (`networks.QuantileCritic`)."""
 
 
 class ConfigError(ValueError):
@@ -87,6 +89,10 @@ class KDACConfig:
     """LayerNorm before each hidden ReLU of the actor (not in the paper)."""
     critic_layer_norm: bool = _state(False)
     """LayerNorm before each hidden ReLU of the critic (not in the paper)."""
+    quantile_head: str = _state("free")
+    """Critic output layer: free, N unconstrained outputs sorted wherever eqs. 21-29 index quantiles
+    (the paper), or monotone, theta_1 + cumulative softplus increments, ascending by construction so
+    that no sort is needed (non-crossing quantiles; not in the paper, an option for speed)."""
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
@@ -321,6 +327,8 @@ class KDACConfig:
         cache = pathlib.Path(self.compilation_cache_dir)
         need(not self.compilation_cache_dir or not cache.exists() or cache.is_dir(),
              "compilation_cache_dir", "must be a directory, or a path where one can be made")
+        need(self.quantile_head in QUANTILE_HEADS, "quantile_head",
+             f"must be one of {', '.join(QUANTILE_HEADS)}")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
         need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,

@@ -5,6 +5,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def hidden_activation(x, layer_norm: bool, name: str):
@@ -49,12 +50,32 @@ class StateActionDense(nn.Module):
         return obs @ kernel[:obs_size] + action @ kernel[obs_size:] + bias
 
 
+MONOTONE_STEP_INIT = 0.01
+"""Initial gap between neighbouring quantiles of the monotone head (its increments' bias is
+softplus^-1 of this), so that N = 200 quantiles start spread over about 2 rather than about 140."""
+
+
+def monotone_quantiles(raw):
+    """[..., N] unconstrained outputs -> [..., N] ascending quantiles, non-crossing by construction.
+
+    theta_1 = raw_1, theta_i = raw_1 + sum_{j=2..i} softplus(raw_j). Every increment is >= 0 in
+    floating point too, so the result is exactly what sorting it would give.
+    """
+    steps = jax.nn.softplus(raw[..., 1:])
+    return jnp.concatenate([raw[..., :1], raw[..., :1] + jnp.cumsum(steps, axis=-1)], axis=-1)
+
+
 class QuantileCritic(nn.Module):
-    """N quantile locations of Z(s, a): MLP on concat(s, a) with ReLU (first layer: StateActionDense)."""
+    """N quantile locations of Z(s, a): MLP on concat(s, a) with ReLU (first layer: StateActionDense).
+
+    `monotone` makes the outputs ascending by construction (`monotone_quantiles`); otherwise they are
+    unconstrained and the losses sort them, as in the paper.
+    """
 
     num_quantiles: int
     hidden: Sequence[int] = (256, 256)
     layer_norm: bool = False
+    monotone: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
@@ -62,14 +83,19 @@ class QuantileCritic(nn.Module):
                               self.layer_norm, "norm_0")
         for i, width in enumerate(self.hidden[1:], start=1):
             x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
-        return nn.Dense(self.num_quantiles, name=f"Dense_{len(self.hidden)}")(x)
+        if not self.monotone:
+            return nn.Dense(self.num_quantiles, name=f"Dense_{len(self.hidden)}")(x)
+        step_bias = float(np.log(np.expm1(MONOTONE_STEP_INIT)))
+        bias_init = lambda key, shape, dtype: jnp.full(shape, step_bias, dtype).at[0].set(0.0)
+        raw = nn.Dense(self.num_quantiles, bias_init=bias_init, name=f"Dense_{len(self.hidden)}")(x)
+        return monotone_quantiles(raw)
 
 
 def make_networks(config, action_size: int):
     """Actor and critic modules sized from the config."""
     return (Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm),
             QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
-                           config.critic_layer_norm))
+                           config.critic_layer_norm, config.quantile_head == "monotone"))
 
 
 def init_params(actor: Actor, critic: QuantileCritic, key, obs_size: int, action_size: int):

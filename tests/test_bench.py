@@ -31,10 +31,10 @@ def test_train_throughput_script_kdac(tmp_path):
     run("train_throughput.py", "--env", "point_mass", "--num_envs", "4", "--updates_per_env_step", "2",
         "--batch_size", "16", "--num_quantiles", "4", "--mc_samples", "2", "--warmup_steps", "64",
         "--chunk_env_steps", "5", "--seconds", "0.5", "--algos", "kdac", "--num_seeds", "2",
-        "--sweep", "eta=0.5,1", "--out", str(out))
+        "--sweep", "eta=0.5,1", "--set", "quantile_head=monotone", "--out", str(out))
     row = json.loads(out.read_text())["rows"][0]
     assert row["algo"] == "kdac" and row["updates_per_s"] == row["env_steps_per_s"] / 4 * 2
-    assert row["agents"] == 4
+    assert row["agents"] == 4 and row["set"] == ["quantile_head=monotone"]
     assert abs(row["updates_per_s_per_agent"] * 4 - row["updates_per_s"]) < 1e-6 * row["updates_per_s"]
     assert row["critic_loss_finite"] is True
 
@@ -109,3 +109,14 @@ def test_diagnose_cartpole_script_reports_every_seed():
     assert result["env_steps"] == 3000 and result["set"] == {"total_steps": 3000, "actor_lr": 1e-4}
     assert len(result["returns"]) == 2 and all(1 <= r <= 200 for r in result["returns"])
     assert len(result["action_saturation"]) == 2
+
+
+def test_update_variants_script_times_each_variant(tmp_path):
+    out = tmp_path / "update.json"
+    run("update_variants.py", "--updates", "5", "--repeats", "1", "--obs_size", "4", "--action_size",
+        "2", "--set", "num_quantiles=4", "mc_samples=2", "batch_size=8", "--out", str(out))
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["variant"] for r in rows] == ["current_fp32", "current_bf16_target", "monotone_head"]
+    assert all(r["updates_per_s"] > 0 and r["critic_finite"] for r in rows)
+    # the variants are different programs: their critics after the same updates differ
+    assert len({r["critic_checksum"] for r in rows}) == 3

@@ -51,6 +51,7 @@ BAD = [
     ({"actor_hidden": (0, 4)}, "actor_hidden"),
     ({"warmup_steps": 5000}, "warmup_steps=5000 is invalid: must be < total_steps=4000"),
     ({"target_dtype": "float16"}, "target_dtype='float16' is invalid: must be float32 or bfloat16"),
+    ({"quantile_head": "sorted"}, "quantile_head='sorted' is invalid: must be one of free, monotone"),
     ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
     ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
     ({"act_with": "both"}, "act_with='both' is invalid: must be target or online"),

@@ -132,9 +132,11 @@ def test_actor_gradient_only_through_actor(setup):
     assert int(new_state.grad_steps) == 1
 
 
-def test_update_decreases_critic_loss_on_fixed_batch(setup):
-    config, _, state, batch = setup
-    learner = make_learner(dataclasses.replace(config, critic_lr=1e-3), OBS, ACT)
+@pytest.mark.parametrize("head", ["free", "monotone"])
+def test_update_decreases_critic_loss_on_fixed_batch(setup, head):
+    config, _, _, batch = setup
+    learner = make_learner(dataclasses.replace(config, critic_lr=1e-3, quantile_head=head), OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
     update = jax.jit(learner.update)
     key = jax.random.PRNGKey(7)
     first = None
@@ -173,3 +175,51 @@ def test_bfloat16_target_pass_is_close_to_float32(setup):
     error = jnp.linalg.norm(targets["bfloat16"] - targets["float32"]) / jnp.linalg.norm(
         targets["float32"])
     assert 0 < float(error) < 2e-2
+
+
+@pytest.fixture
+def monotone_setup(setup):
+    config, _, state, batch = setup
+    config = dataclasses.replace(config, quantile_head="monotone")
+    learner = make_learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    state = state.replace(
+        target_critic_params=jax.tree.map(lambda x: x * 0.9, state.critic_params),
+        target_actor_params=jax.tree.map(lambda x: x * 1.1, state.actor_params))
+    return config, learner, state, batch
+
+
+def test_monotone_head_skips_every_sort_and_matches_the_sorting_equations(monotone_setup):
+    """With quantile_head=monotone the update holds no sort, and its target, loss and Q_clip are those
+    the sorting equations give on the same critic outputs."""
+    config, learner, state, batch = monotone_setup
+    actor, critic = make_networks(config, ACT)
+    key, k = jax.random.PRNGKey(3), 2
+    # the target against the per-sample reference, which sorts
+    key_s, key_next = jax.random.split(key)
+    mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean, std=config.mc_noise_std,
+              clip=True)
+    a_mc = sample_mc_actions(key_s, batch.action, **mc)
+    a_next_mc = sample_mc_actions(key_next, actor.apply(state.target_actor_params, batch.next_obs),
+                                  **mc)
+    q = lambda o, a: np.asarray(critic.apply(state.target_critic_params, o, a))
+    want = np_target(q(batch.obs, batch.action),
+                     np.stack([q(batch.obs, a_mc[:, j]) for j in range(config.mc_samples)], 1),
+                     np.stack([q(batch.next_obs, a_next_mc[:, j]) for j in range(config.mc_samples)], 1),
+                     np.asarray(batch.reward), config.discount * (1 - np.asarray(batch.terminated)),
+                     config.eta)
+    target = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key)
+    np.testing.assert_allclose(target, want, rtol=1e-4, atol=1e-5)
+    # the loss and Q_clip equal the sorting versions exactly: the outputs come ascending
+    quantiles = critic.apply(state.critic_params, batch.obs, batch.action)
+    loss, _ = learner.critic_loss(state.critic_params, state.target_actor_params,
+                                  state.target_critic_params, batch, key, k)
+    np.testing.assert_array_equal(loss, losses.clipped_quantile_huber_loss(quantiles, target, k))
+    np.testing.assert_array_equal(learner.q_clip(state.critic_params, batch.obs, batch.action, k),
+                                  losses.clipped_mean(quantiles, k))
+    # no sort left in the compiled update; the free head's update has them
+    jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.update)(st, batch, key, k))
+    assert "sort" not in jaxpr(learner, state)
+    free = make_learner(dataclasses.replace(config, quantile_head="free"), OBS, ACT)
+    assert "sort" in jaxpr(free, free.init(jax.random.PRNGKey(0)))
+

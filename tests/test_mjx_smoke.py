@@ -1,4 +1,8 @@
-"""One short real-MJX run per paper environment: few envs, few steps, tiny nets; shapes and finite metrics."""
+"""One short real-MJX run per paper environment: few envs, few steps, tiny nets; shapes and finite metrics.
+
+Each compile of the MJX step costs 10-20 s of CPU, so the evaluation rollout (the same code for every
+env, nothing env-specific beyond the step already compiled into the chunk) is compiled for ant only.
+"""
 
 import jax
 import numpy as np
@@ -33,9 +37,10 @@ def test_mjx_env_trains_and_checkpoints(env, tmp_path):
     assert traces["train_chunk"] == 1
     stored = np.asarray(carry.buffer.data.next_obs[: int(carry.buffer.size)])
     assert np.all(np.isfinite(stored))
-    result = trainer.evaluate(carry, jax.random.PRNGKey(1))
-    assert np.isfinite(float(result["eval/episode_return"]))
-    assert 1 <= float(result["eval/episode_length"]) <= 30
+    if env == "ant":
+        result = trainer.evaluate(carry, jax.random.PRNGKey(1))
+        assert np.isfinite(float(result["eval/episode_return"]))
+        assert 1 <= float(result["eval/episode_length"]) <= 30
     # the MJX state (with its zero-size arrays) survives a checkpoint round trip
     saver = checkpoint.Checkpointer(tmp_path, config)
     saver.save(carry)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdac_jax.networks import QuantileCritic
+from kdac_jax.networks import MONOTONE_STEP_INIT, QuantileCritic, monotone_quantiles
 
 
 class ConcatCritic(nn.Module):
@@ -48,3 +48,28 @@ def test_one_state_broadcasts_against_many_actions():
     looped = jnp.stack([critic.apply(params, obs, actions[:, j]) for j in range(6)], axis=1)
     assert broadcast.shape == (3, 6, 4)
     np.testing.assert_allclose(broadcast, looped, rtol=1e-5, atol=1e-6)
+
+
+def test_monotone_head_is_ascending_and_starts_narrow():
+    """quantile_head=monotone: ascending outputs for any parameters (no sort needed), and at
+    initialisation neighbouring quantiles about MONOTONE_STEP_INIT apart rather than O(1)."""
+    obs = jax.random.normal(jax.random.PRNGKey(4), (64, 6))
+    action = jax.random.uniform(jax.random.PRNGKey(5), (64, 2), minval=-1, maxval=1)
+    critic = QuantileCritic(50, (32, 32), monotone=True)
+    params = critic.init(jax.random.PRNGKey(3), obs, action)
+    q = critic.apply(params, obs, action)
+    assert q.shape == (64, 50)
+    gaps = np.diff(np.asarray(q), axis=-1)
+    assert np.all(gaps >= 0)
+    assert 0.2 * MONOTONE_STEP_INIT < float(np.median(gaps)) < 5 * MONOTONE_STEP_INIT
+    # far from initialisation (large weights, extreme raw outputs) it still never crosses
+    wild = jax.tree.map(lambda x: 30.0 * jax.random.normal(jax.random.PRNGKey(9), x.shape), params)
+    assert np.all(np.diff(np.asarray(critic.apply(wild, obs, action)), axis=-1) >= 0)
+
+
+def test_monotone_quantiles_is_first_output_plus_cumulative_softplus():
+    raw = jax.random.normal(jax.random.PRNGKey(0), (3, 7)) * 4.0
+    expected = np.asarray(raw[:, :1]) + np.concatenate(
+        [np.zeros((3, 1)), np.cumsum(np.log1p(np.exp(np.asarray(raw[:, 1:], np.float64))), axis=-1)],
+        axis=-1)
+    np.testing.assert_allclose(monotone_quantiles(raw), expected, rtol=1e-5, atol=1e-5)
