@@ -1,6 +1,13 @@
 """The catalogue of bad inputs: each is a one-line `error: ...` on stderr, exit code 2, no traceback,
-and every file that already existed is left byte-for-byte as it was."""
+and every file that already existed is left byte-for-byte as it was.
 
+Every case runs through `kdac_jax.cli.main`, the function train.py calls, in the test process (a
+fresh interpreter per case would spend most of its time importing jax); a few run through the real
+script as well.
+"""
+
+import contextlib
+import io
 import pathlib
 import shutil
 import subprocess
@@ -9,6 +16,7 @@ import sys
 import pytest
 
 from conftest import cli_flags
+from kdac_jax import cli
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 BASE = cli_flags(total_steps=600, episode_length=20, actor_hidden=(16,), critic_hidden=(16,),
@@ -16,9 +24,22 @@ BASE = cli_flags(total_steps=600, episode_length=20, actor_hidden=(16,), critic_
                  buffer_size=1000, checkpoint_every=200)
 
 
-def run(args, cwd=ROOT):
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=cwd,
+def run(args):
+    """train.py ARGS in a fresh interpreter: (exit code, stderr)."""
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
+    return proc.returncode, proc.stderr
+
+
+def run_in_process(args):
+    """`cli.main(ARGS)` here, as train.py calls it: (exit code, stderr)."""
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        try:
+            code = cli.main(list(args))
+        except SystemExit as stop:  # argparse's own errors
+            code = stop.code
+    return code, stderr.getvalue()
 
 
 def snapshot(folder: pathlib.Path) -> dict:
@@ -28,8 +49,8 @@ def snapshot(folder: pathlib.Path) -> dict:
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("good")
-    proc = run([*BASE, "--output_dir", str(out), "--run_name", "run"])
-    assert proc.returncode == 0, proc.stderr
+    code, stderr = run([*BASE, "--output_dir", str(out), "--run_name", "run"])
+    assert code == 0, stderr
     return out / "run"
 
 
@@ -151,25 +172,39 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_bad_input(case, finished_run, tmp_path):
+THROUGH_THE_SCRIPT = ["unknown_flag", "zero_eta", "resume_incompatible", "output_dir_holds_run"]
+
+
+def check_refused(case, finished_run, tmp_path, launch):
     _, extra, message = case
     shutil.copytree(finished_run, tmp_path / "run")  # every case starts with a finished run beside it
     args = extra(tmp_path) if callable(extra) else extra
     before = snapshot(tmp_path)
     if "--resume" in args:
-        proc = run(args)
+        code, stderr = launch(args)
     elif "--output_dir" in args:
-        proc = run([*BASE, *args])
+        code, stderr = launch([*BASE, *args])
     else:
-        proc = run([*BASE, "--output_dir", str(tmp_path / "new"), *args])
-    assert proc.returncode == 2, (proc.returncode, proc.stderr)
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
-    assert len(errors) == 1 and message in errors[0], proc.stderr
+        code, stderr = launch([*BASE, "--output_dir", str(tmp_path / "new"), *args])
+    assert code == 2, (code, stderr)
+    assert "Traceback" not in stderr
+    errors = [line for line in stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and message in errors[0], stderr
     assert snapshot(tmp_path) == before  # nothing written, nothing changed
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input(case, finished_run, tmp_path):
+    check_refused(case, finished_run, tmp_path, run_in_process)
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c[0] in THROUGH_THE_SCRIPT],
+                         ids=[c[0] for c in CASES if c[0] in THROUGH_THE_SCRIPT])
+def test_bad_input_through_the_script(case, finished_run, tmp_path):
+    check_refused(case, finished_run, tmp_path, run)
+
+
 def test_catalogue_has_at_least_20_cases():
     assert len(CASES) >= 20
+    assert {c[0] for c in CASES} >= set(THROUGH_THE_SCRIPT)
