@@ -1,6 +1,8 @@
 """Brax SAC learning runs logged like ours (metrics.jsonl with `eval/episode_return`), so that
 `python -m kdac_jax.plots` compares them with KDAC runs. Paper settings passed explicitly (brax defaults: gamma 0.9, lr 1e-4):
   python bench/brax_sac_run.py --env ant --seeds 0,1,2 --total_steps 1000000 --out_dir runs/sac-ant
+metrics.jsonl holds the seeds that finished; seed_<k>.partial.jsonl the running seed's evaluations so
+far (rewritten after each, removed when the seed ends), so a run cut mid-seed keeps its curve.
 """
 
 import argparse
@@ -35,16 +37,22 @@ def main():
     curves = {}
     for seed in seeds:  # one after another; the log is rewritten after each (a cut run keeps them)
         start, curve = time.time(), []
+        partial = out / f"seed_{seed}.partial.jsonl"  # the running seed's evaluations so far
+
+        def record(step, metrics, curve=curve, start=start, seed=seed, partial=partial):
+            curve.append((int(step), float(metrics["eval/episode_reward"]), time.time() - start))
+            write_log(partial, {seed: curve})
+
         sac.train(environment=envs.get_environment(args.env, backend="mjx"),
                   num_timesteps=args.total_steps, episode_length=args.episode_length,
                   num_envs=args.num_envs, num_eval_envs=args.eval_episodes, learning_rate=3e-4,
                   discounting=0.99, batch_size=256, num_evals=args.num_evals,
                   min_replay_size=args.warmup_steps, max_replay_size=1_000_000,
                   grad_updates_per_step=args.updates_per_env_step, deterministic_eval=True,
-                  seed=seed, progress_fn=lambda step, m: curve.append(
-                      (int(step), float(m["eval/episode_reward"]), time.time() - start)))
+                  seed=seed, progress_fn=record)
         curves[seed] = curve
         write_log(out / "metrics.jsonl", curves)
+        partial.unlink(missing_ok=True)
 
 
 def write_log(path, curves: dict) -> None:

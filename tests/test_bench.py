@@ -49,6 +49,7 @@ def test_brax_sac_run_logs_curves_our_plots_read(tmp_path):
     steps, values = group_curves([out], "eval/episode_return")
     assert values.shape == (2, len(steps)) and len(steps) == 3
     assert np.all(np.isfinite(values))
+    assert not list(out.glob("*.partial.jsonl"))  # each seed's running log is gone once it ends
 
 
 def test_profile_script_times_traces_and_summarises(tmp_path):
