@@ -121,3 +121,15 @@ def test_update_variants_script_times_each_variant(tmp_path):
     assert all(r["updates_per_s"] > 0 and r["critic_finite"] for r in rows)
     # the variants are different programs: their critics after the same updates differ
     assert len({r["critic_checksum"] for r in rows}) == 3
+
+
+def test_baseline_return_script_scores_random_and_zero_actions():
+    proc = subprocess.run([sys.executable, str(BENCH / "baseline_return.py"), "--env", "point_mass",
+                           "--episodes", "8", "--episode_length", "50"], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    for policy in ("random", "zero"):
+        assert result[policy]["episode_length"] == 50  # point_mass never terminates
+        assert np.isfinite(result[policy]["return"]) and result[policy]["return_std"] > 0
+    assert result["random"]["return"] != result["zero"]["return"]
