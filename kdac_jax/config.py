@@ -231,6 +231,11 @@ class KDACConfig:
         return settings
 
     @property
+    def monotone_head(self) -> bool:
+        """Whether the critic's quantiles come ascending by construction (no sort needed)."""
+        return self.quantile_head == "monotone"
+
+    @property
     def is_sweep(self) -> bool:
         """Whether `sweep` names any axis (its settings then log to sweep/<setting>/)."""
         return bool(self.sweep.split())

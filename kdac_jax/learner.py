@@ -56,7 +56,7 @@ def sample_mc_actions(key, action, num_samples, mean, std, clip):
 def make_learner(config, obs_size: int, action_size: int) -> Learner:
     actor, critic = make_networks(config, action_size)
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
-    ascending = config.quantile_head == "monotone"  # the critic's outputs need no sort
+    ascending = config.monotone_head  # the critic's outputs need no sort
 
     def critic_at_samples(params, obs, actions):
         """Critic at one state per row and n actions per row, computed in the dtype of `params`:

@@ -95,7 +95,7 @@ def make_networks(config, action_size: int):
     """Actor and critic modules sized from the config."""
     return (Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm),
             QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
-                           config.critic_layer_norm, config.quantile_head == "monotone"))
+                           config.critic_layer_norm, config.monotone_head))
 
 
 def init_params(actor: Actor, critic: QuantileCritic, key, obs_size: int, action_size: int):
