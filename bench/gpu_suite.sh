@@ -19,9 +19,11 @@ for s in $sections; do
     env_ant) run env_ant 150 env_throughput.py --envs ant --num_envs 64,1024,4096 --steps 500 ;;
     kdac_sac_64) run kdac_sac_64 420 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 15 ;;
     kdac_sac_1024) run kdac_sac_1024 200 train_throughput.py --env ant --num_envs 1024 --updates_per_env_step 16 --chunk_env_steps 100 --seconds 15 --sac_epoch_vec_steps 100 ;;
-    update) run update 150 update_variants.py --updates 1000 ;;  # update only, paper sizes, fp32 + bf16 target
+    update) run update 260 update_variants.py --updates 1000 ;;  # update only, paper sizes, fp32 + bf16 target
     seeds) for n in 1 3 5; do run "seeds_$n" 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --num_seeds "$n"; done ;;  # per-agent rate
     sweep_clip) run sweep_clip 200 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --num_seeds 3 --sweep "k_start/k_end=0.1/0.01,0/0" ;;  # KDAC + no-clip, 6 agents
+    sort_kernel) run sort_kernel 150 sort_kernel.py ;;  # the CUDA row sort: same results as jnp.sort, then its time
+    cuda_sort_64) run cuda_sort_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set sort_kernel=cuda ;;
     monotone_64) run monotone_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set quantile_head=monotone ;;  # no sorts
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;
     sac_64) run sac_64 280 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --sac_epoch_vec_steps 50 --algos brax_sac ;;

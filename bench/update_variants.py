@@ -2,8 +2,8 @@
 buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what differs is the update.
 
   python bench/update_variants.py --base OLD/kdac_jax/learner.py --out FILE
-Variants: the current learner in float32, with `target_dtype=bfloat16` and with
-`quantile_head=monotone` (no sorts), and, with --base, an
+Variants: the current learner in float32, with `target_dtype=bfloat16`, with
+`quantile_head=monotone` (no sorts), on a CUDA GPU with `sort_kernel=cuda`, and, with --base, an
 earlier `learner.py` (loaded from its file; it must work with this checkout's other modules).
 """
 
@@ -91,6 +91,9 @@ def main():
                 "monotone_head": learner_lib.make_learner(
                     dataclasses.replace(config, quantile_head="monotone"), args.obs_size,
                     args.action_size)}
+    if jax.default_backend() == "gpu":
+        variants["cuda_sort"] = learner_lib.make_learner(
+            dataclasses.replace(config, sort_kernel="cuda"), args.obs_size, args.action_size)
     if args.base:
         spec = importlib.util.spec_from_file_location("base_learner", args.base)
         base = importlib.util.module_from_spec(spec)

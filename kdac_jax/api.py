@@ -22,22 +22,31 @@ def make_config(overrides: dict | None = None, config_file=None) -> config_lib.K
 def start_run(config: config_lib.KDACConfig):
     """Checks what a new run needs before any compile (the env exists, the devices do) and makes
     its run directory; returns it. Shared by `train` and `python train.py`."""
-    from kdac_jax import envs, sharding  # heavy (jax, brax): imported on first use
+    from kdac_jax import envs  # heavy (jax, brax): imported on first use
     from kdac_jax import run_dir as run_dir_lib
 
     envs.check_env_name(config.env)
-    sharding.resolve_num_devices(config)
+    check_this_process(config)
     return run_dir_lib.new_run_dir(config)
 
 
 def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
     """The config a resume of `run_dir` with `overrides` trains, checked before any compile."""
     from kdac_jax import run_dir as run_dir_lib
-    from kdac_jax import sharding
 
     config = run_dir_lib.resume_config(run_dir, overrides)
-    sharding.resolve_num_devices(config)
+    check_this_process(config)
     return config
+
+
+def check_this_process(config: config_lib.KDACConfig) -> None:
+    """What only the running process can tell, before any compile: the devices exist, and the CUDA
+    sort kernel (sort_kernel=cuda) can run and is built."""
+    from kdac_jax import cuda_sort, sharding
+
+    sharding.resolve_num_devices(config)
+    if config.sort_kernel == "cuda":
+        cuda_sort.ensure_available()
 
 
 def train(config=None, run_dir=None, resume: bool = False, progress: bool = True,

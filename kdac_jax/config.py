@@ -25,6 +25,10 @@ SWEEPABLE = ("k_start", "k_end", "eta")
 """Fields a sweep may vary: traced values of the compiled program, so its agents can differ in them."""
 QUANTILE_HEADS = ("free", "monotone")
 """Critic output layers (`networks.QuantileCritic`)."""
+SORT_KERNELS = ("xla", "cuda")
+"""How the free head's quantiles are sorted (`learner.quantile_sort`)."""
+CUDA_SORT_MAX_ROW = 512
+"""Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/csrc/row_sort.cu`)."""
 
 
 class ConfigError(ValueError):
@@ -128,6 +132,10 @@ class KDACConfig:
     """sigma of the Monte-Carlo action noise (eq. 26)."""
     mc_clip_actions: bool = True
     """Clip Monte-Carlo actions to the action bounds [-1, 1]."""
+    sort_kernel: str = "xla"
+    """How the free head's quantiles are sorted (eqs. 21-29): xla (jnp.sort, any backend) or cuda, a
+    CUDA kernel of this package that sorts one row per warp (`kdac_jax.cuda_sort`; CUDA GPUs only,
+    built with nvcc on first use). Same order and the same values; only the speed differs."""
     target_dtype: str = "float32"
     """Matmul dtype of the target critic's Monte-Carlo pass (eqs. 25-27), float32 or bfloat16; its
     quantiles are sorted and soft-maxed in float32 either way (docs/BENCHMARKS.md has the trade-off)."""
@@ -334,6 +342,12 @@ class KDACConfig:
              "compilation_cache_dir", "must be a directory, or a path where one can be made")
         need(self.quantile_head in QUANTILE_HEADS, "quantile_head",
              f"must be one of {', '.join(QUANTILE_HEADS)}")
+        need(self.sort_kernel in SORT_KERNELS, "sort_kernel", f"must be one of {', '.join(SORT_KERNELS)}")
+        if self.sort_kernel == "cuda":
+            need(self.num_quantiles <= CUDA_SORT_MAX_ROW, "num_quantiles",
+                 f"must be <= {CUDA_SORT_MAX_ROW} with sort_kernel=cuda (the kernel's longest row)")
+            need(not self.monotone_head, "sort_kernel",
+                 "must be xla with quantile_head=monotone, whose quantiles need no sort")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
         need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,

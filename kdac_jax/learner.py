@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from kdac_jax import losses
+from kdac_jax import cuda_sort, losses
 from kdac_jax.networks import init_params, make_networks
 from kdac_jax.replay_buffer import Transition
 
@@ -53,10 +53,21 @@ def sample_mc_actions(key, action, num_samples, mean, std, clip):
     return jnp.clip(samples, -1.0, 1.0) if clip else samples
 
 
+def quantile_sort(config):
+    """The sort every loss uses: none for the monotone head (ascending by construction), the CUDA
+    kernel for sort_kernel=cuda (checked and built here, before anything is compiled), else jnp's."""
+    if config.monotone_head:
+        return losses.presorted
+    if config.sort_kernel == "cuda":
+        cuda_sort.ensure_available()
+        return cuda_sort.cuda_sort
+    return losses.sort_quantiles
+
+
 def make_learner(config, obs_size: int, action_size: int) -> Learner:
     actor, critic = make_networks(config, action_size)
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
-    ascending = config.monotone_head  # the critic's outputs need no sort
+    sort = quantile_sort(config)
 
     def critic_at_samples(params, obs, actions):
         """Critic at one state per row and n actions per row, computed in the dtype of `params`:
@@ -72,7 +83,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         next_action = actor.apply(target_actor_params, batch.next_obs)
         if not config.kl_regularization:
             q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
-            return losses.distributional_td_target(q_next, batch.reward, discount, ascending)
+            return losses.distributional_td_target(q_next, batch.reward, discount, sort)
         params = jax.tree.map(lambda x: x.astype(config.target_dtype), target_critic_params)
         key_s, key_next = jax.random.split(key)
         mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
@@ -85,7 +96,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         q_s, q_next = jnp.split(critic_at_samples(
             params, jnp.concatenate([batch.obs, batch.next_obs]),
             jnp.concatenate([anchors(batch.action, key_s), anchors(next_action, key_next)])), 2)
-        return losses.kl_regularized_target(q_s, q_next, batch.reward, discount, eta, ascending)
+        return losses.kl_regularized_target(q_s, q_next, batch.reward, discount, eta, sort)
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped,
                     eta=config.eta):
@@ -94,13 +105,12 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
                 bellman_target(target_actor_params, target_critic_params, batch, key, eta))
         quantiles = critic.apply(critic_params, batch.obs, batch.action)
         loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped,
-                                                    config.huber_kappa, ascending)
+                                                    config.huber_kappa, sort)
         return loss, {"target_mean": jnp.mean(target)}
 
     def q_clip(critic_params, obs, action, num_clipped):
         """The critic's clipped value estimate Q_clip(s, a), eqs. 22 and 24: [B]."""
-        return losses.clipped_mean(critic.apply(critic_params, obs, action), num_clipped,
-                                   ascending)
+        return losses.clipped_mean(critic.apply(critic_params, obs, action), num_clipped, sort)
 
     def actor_loss(actor_params, critic_params, obs, num_clipped):
         action = actor.apply(actor_params, obs)

@@ -30,14 +30,20 @@ def num_clipped_quantiles(step, total_steps, num_quantiles, k_start, k_end, deca
     return jnp.floor(fraction * num_quantiles).astype(jnp.int32)
 
 
-def sort_quantiles(values, ascending=False):
+def sort_quantiles(values):
     """Ascending along the last axis, the order the sorted quantile index of eqs. 21 and 25 refers to.
 
     Unstable: tied quantiles hold equal values, so their order cannot change the result, and a stable
-    sort would carry an extra index operand through every compare. `ascending=True` says the values
-    come sorted already (the monotone quantile head) and returns them as they are: no sort at all.
+    sort would carry an extra index operand through every compare. Each function below takes the sort
+    it uses as `sort`: this one by default, `presorted` for the monotone quantile head, or
+    `kdac_jax.cuda_sort.cuda_sort` (`sort_kernel: cuda`).
     """
-    return values if ascending else jnp.sort(values, axis=-1, stable=False)
+    return jnp.sort(values, axis=-1, stable=False)
+
+
+def presorted(values):
+    """The sort of quantiles that come ascending already (the monotone quantile head): none at all."""
+    return values
 
 
 def boltzmann_softmax(values, eta, axis):
@@ -49,7 +55,7 @@ def boltzmann_softmax(values, eta, axis):
     return jnp.sum(weights * values, axis=axis)
 
 
-def kl_regularized_target(q_s, q_next, reward, discount, eta, ascending=False):
+def kl_regularized_target(q_s, q_next, reward, discount, eta, sort=sort_quantiles):
     """KL-regularised distributional Bellman target, eq. 25 with eq. 27, per sorted quantile index.
 
     T_i = theta_i(s, a) - B_eta theta_i(s) + r + discount * B_eta theta_i(s').
@@ -67,20 +73,20 @@ def kl_regularized_target(q_s, q_next, reward, discount, eta, ascending=False):
       reward: [B].
       discount: [B], gamma, or 0 where s' is terminal.
       eta: Boltzmann temperature (KL regularisation strength).
-      ascending: the quantiles come sorted already (`sort_quantiles`).
+      sort: the ascending sort along the last axis (`sort_quantiles`, `presorted`).
     Returns:
       [B, N] target indexed by sorted quantile index.
     """
     chex.assert_rank([q_s, q_next, reward, discount], [3, 3, 1, 1])
     chex.assert_equal_shape([q_s, q_next])
     chex.assert_equal_shape_prefix([q_s, reward, discount], 1)
-    ranked_s, ranked_next = sort_quantiles(q_s, ascending), sort_quantiles(q_next, ascending)
+    ranked_s, ranked_next = sort(q_s), sort(q_next)
     b_s = boltzmann_softmax(ranked_s[:, 1:], eta, axis=1)
     b_next = boltzmann_softmax(ranked_next[:, 1:], eta, axis=1)
     return ranked_s[:, 0] - b_s + reward[:, None] + discount[:, None] * b_next
 
 
-def distributional_td_target(q_next, reward, discount, ascending=False):
+def distributional_td_target(q_next, reward, discount, sort=sort_quantiles):
     """Target without KL regularisation (the paper's "no KL" ablation, eq. 19 on sorted quantiles).
 
     T_i = r + discount * sorted(theta(s', a'))_i.
@@ -89,13 +95,13 @@ def distributional_td_target(q_next, reward, discount, ascending=False):
       q_next: [B, N] target-critic quantiles at (s', a' = pi(s'; phi-)), unsorted.
       reward: [B].
       discount: [B], gamma, or 0 where s' is terminal.
-      ascending: the quantiles come sorted already (`sort_quantiles`).
+      sort: the ascending sort along the last axis (`sort_quantiles`, `presorted`).
     Returns:
       [B, N] target indexed by sorted quantile index.
     """
     chex.assert_rank([q_next, reward, discount], [2, 1, 1])
     chex.assert_equal_shape_prefix([q_next, reward, discount], 1)
-    return reward[:, None] + discount[:, None] * sort_quantiles(q_next, ascending)
+    return reward[:, None] + discount[:, None] * sort(q_next)
 
 
 def _kept_mask(num_quantiles, num_clipped):
@@ -109,7 +115,7 @@ def huber(u, kappa):
     return jnp.where(abs_u <= kappa, 0.5 * u**2, kappa * (abs_u - 0.5 * kappa))
 
 
-def clipped_quantile_huber_loss(quantiles, target, num_clipped, kappa=1.0, ascending=False):
+def clipped_quantile_huber_loss(quantiles, target, num_clipped, kappa=1.0, sort=sort_quantiles):
     """Clipped quantile-regression Huber loss, eq. 28 (with eqs. 16-17), averaged over the batch.
 
     J = 1/(N-K)^2 sum_{i<N-K} sum_{j<N-K} rho_{tau_i}(T_j - theta_i(s, a)), tau_i = (2i + 1) / (2N),
@@ -121,14 +127,14 @@ def clipped_quantile_huber_loss(quantiles, target, num_clipped, kappa=1.0, ascen
       target: [B, N] Bellman target indexed by sorted quantile index (no gradient is taken).
       num_clipped: K, int scalar (may be traced).
       kappa: Huber threshold.
-      ascending: the quantiles come sorted already (`sort_quantiles`).
+      sort: the ascending sort along the last axis (`sort_quantiles`, `presorted`).
     Returns:
       scalar loss.
     """
     chex.assert_rank([quantiles, target], 2)
     chex.assert_equal_shape([quantiles, target])
     num_quantiles = quantiles.shape[-1]
-    theta = sort_quantiles(quantiles, ascending)
+    theta = sort(quantiles)
     tau = (2.0 * jnp.arange(num_quantiles) + 1.0) / (2.0 * num_quantiles)
     u = jax.lax.stop_gradient(target)[:, None, :] - theta[:, :, None]  # [B, i, j]
     rho = jnp.abs(tau[None, :, None] - (u < 0.0)) * huber(u, kappa)
@@ -139,13 +145,13 @@ def clipped_quantile_huber_loss(quantiles, target, num_clipped, kappa=1.0, ascen
     return jnp.mean(per_sample)
 
 
-def clipped_mean(quantiles, num_clipped, ascending=False):
+def clipped_mean(quantiles, num_clipped, sort=sort_quantiles):
     """Mean of the lowest N - K sorted quantiles: Q_clip of eqs. 22 and 24, used by eq. 29.
 
     Args:
       quantiles: [B, N] critic outputs, unsorted.
       num_clipped: K, int scalar (may be traced).
-      ascending: the quantiles come sorted already (`sort_quantiles`).
+      sort: the ascending sort along the last axis (`sort_quantiles`, `presorted`).
     Returns:
       [B] clipped means.
     """
@@ -153,4 +159,4 @@ def clipped_mean(quantiles, num_clipped, ascending=False):
     num_quantiles = quantiles.shape[-1]
     kept = _kept_mask(num_quantiles, num_clipped)
     num_kept = jnp.asarray(num_quantiles - num_clipped, jnp.float32)
-    return jnp.sum(sort_quantiles(quantiles, ascending) * kept, axis=-1) / num_kept
+    return jnp.sum(sort(quantiles) * kept, axis=-1) / num_kept

@@ -128,6 +128,8 @@ CASES = [
     ("fractional_updates", ["--update_ratio", "0.3"], "update_ratio=0.3 is invalid"),
     ("discount_above_one", ["--discount", "1.5"], "discount=1.5 is invalid"),
     ("too_many_devices", ["--num_devices", "64"], "num_devices=64 is invalid: only 1 local device"),
+    ("unknown_sort_kernel", ["--sort_kernel", "triton"], "sort_kernel='triton' is invalid: must be one of xla, cuda"),
+    ("cuda_sort_without_gpu", ["--sort_kernel", "cuda"], "sort_kernel='cuda' is invalid here: it runs on a CUDA GPU"),
     ("resume_missing_dir", lambda d: ["--resume", str(d / "no_such_run")], "no run there"),
     ("resume_dir_without_config", lambda d: (d.joinpath("empty").mkdir(), ["--resume", str(d / "empty")])[-1],
      "no run there (config.yaml missing)"),
