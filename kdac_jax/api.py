@@ -44,8 +44,12 @@ def check_this_process(config: config_lib.KDACConfig) -> None:
     sort kernel (sort_kernel=cuda) can run and is built."""
     from kdac_jax import cuda_sort, sharding
 
-    sharding.resolve_num_devices(config)
+    num_devices = sharding.resolve_num_devices(config)
     if config.sort_kernel == "cuda":
+        if num_devices > 1:  # XLA would gather every sharded operand of the custom call
+            raise config_lib.ConfigError(
+                f"sort_kernel='cuda' is invalid with {num_devices} devices: the kernel has no "
+                "partitioning rule; set num_devices=1 or sort_kernel=xla")
         cuda_sort.ensure_available()
 
 

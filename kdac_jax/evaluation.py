@@ -64,11 +64,10 @@ def make_evaluator(venv: VectorEnv, policy, q_clip, discount: float):
         state = venv.reset(key).brax_state
 
         def step(carry, _):
-            brax_state, alive = carry
-            action = policy(actor_params, brax_state.obs)
-            q = q_clip(critic_params, brax_state.obs, action, num_clipped)
-            nxt = jax.vmap(venv.env.step)(brax_state, action)
-            return (nxt, alive * (1.0 - (nxt.done > 0.5))), (nxt.reward, alive, q)
+            obs = carry[0].obs
+            action = policy(actor_params, obs)
+            carry, (reward, alive) = _advance(venv, carry, action)
+            return carry, (reward, alive, q_clip(critic_params, obs, action, num_clipped))
 
         ones = jnp.ones((venv.num_envs,))
         (_, alive_after), (rewards, alive, q) = jax.lax.scan(
@@ -76,6 +75,37 @@ def make_evaluator(venv: VectorEnv, policy, q_clip, discount: float):
         return episode_metrics(rewards, alive, 1.0 - alive_after, q, discount)
 
     return evaluate
+
+
+def make_action_baseline(venv: VectorEnv):
+    """Returns pure `baseline(key, random_actions) -> (returns [E], lengths [E])`: what an untrained
+    agent scores, against which "it learns" is judged. venv.num_envs episodes of uniform random
+    actions in [-1, 1] (`random_actions` true) or of zero actions, scored as `make_evaluator` scores
+    them (undiscounted, until each episode first ends, at most venv.episode_length steps)."""
+
+    def baseline(key, random_actions):
+        reset_key, action_key = jax.random.split(key)
+        shape = (venv.num_envs, venv.action_size)
+
+        def step(carry, step_key):
+            action = jnp.where(random_actions, jax.random.uniform(step_key, shape, minval=-1, maxval=1),
+                               jnp.zeros(shape))
+            return _advance(venv, carry, action)
+
+        carry = (venv.reset(reset_key).brax_state, jnp.ones((venv.num_envs,)))
+        _, (rewards, alive) = jax.lax.scan(step, carry,
+                                           jax.random.split(action_key, venv.episode_length))
+        return jnp.sum(rewards * alive, axis=0), jnp.sum(alive, axis=0)
+
+    return baseline
+
+
+def _advance(venv: VectorEnv, carry, action):
+    """One step of every episode: carry (brax state, alive) -> (next carry, (reward, alive before the
+    step)); alive drops to 0 once an episode has ended, so its later rewards do not count."""
+    brax_state, alive = carry
+    nxt = jax.vmap(venv.env.step)(brax_state, action)
+    return (nxt, alive * (1.0 - (nxt.done > 0.5))), (nxt.reward, alive)
 
 
 def masked_mean(values, mask):

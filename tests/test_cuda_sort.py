@@ -80,6 +80,16 @@ def test_cuda_kernel_refused_without_a_cuda_gpu():
     assert free.obs_size == 3
 
 
+def test_cuda_kernel_refused_across_devices(monkeypatch):
+    """The kernel has no partitioning rule, so a run over several devices is refused up front."""
+    from kdac_jax import api, sharding
+
+    monkeypatch.setattr(sharding, "resolve_num_devices", lambda config: 2)
+    config = make_config({"env": "point_mass", "sort_kernel": "cuda"})
+    with pytest.raises(ConfigError, match="sort_kernel='cuda' is invalid with 2 devices"):
+        api.check_this_process(config)
+
+
 def test_missing_nvcc_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(shutil, "which", lambda name: None)
     monkeypatch.setenv("CUDA_HOME", str(tmp_path))

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kdac_jax.envs import make_vector_env
+from kdac_jax.evaluation import make_action_baseline
 from kdac_jax.trainer import make_train
 
 from conftest import TraceCounter, tiny_config
@@ -15,17 +16,8 @@ from conftest import TraceCounter, tiny_config
 def random_policy_return(config, episodes=64):
     """Mean return of uniform random actions, scored like the evaluator (until termination)."""
     venv = make_vector_env(dataclasses.replace(config, num_envs=episodes))
-    state = venv.reset(jax.random.PRNGKey(123))
-    alive, total, key = np.ones(episodes), np.zeros(episodes), jax.random.PRNGKey(5)
-    brax_state = state.brax_state
-    step = jax.jit(jax.vmap(venv.env.step))
-    for _ in range(config.episode_length):
-        key, sub = jax.random.split(key)
-        action = jax.random.uniform(sub, (episodes, venv.action_size), minval=-1, maxval=1)
-        brax_state = step(brax_state, action)
-        total += alive * np.asarray(brax_state.reward)
-        alive *= 1.0 - np.asarray(brax_state.done)
-    return total.mean()
+    returns, _ = jax.jit(make_action_baseline(venv))(jax.random.PRNGKey(123), True)
+    return float(returns.mean())
 
 
 def test_learns_point_mass_far_above_random_policy():
