@@ -100,11 +100,11 @@ def ensure_available() -> None:
 
 def cuda_sort_with_permutation(values):
     """[..., n] float32 -> (ascending values, int32 column of each) through the registered kernel."""
-    if values.shape[-1] > CUDA_SORT_MAX_ROW:
-        raise ValueError(f"rows of {values.shape[-1]} values: the CUDA sort takes at most "
-                         f"{CUDA_SORT_MAX_ROW}")
+    if values.shape[-1] > CUDA_SORT_MAX_ROW or values.dtype != jnp.float32:
+        raise ValueError(f"the CUDA sort takes float32 rows of at most {CUDA_SORT_MAX_ROW} values, "
+                         f"not {values.dtype} rows of {values.shape[-1]}")
     out = (jax.ShapeDtypeStruct(values.shape, jnp.float32), jax.ShapeDtypeStruct(values.shape, jnp.int32))
-    return jax.ffi.ffi_call(TARGET_NAME, out, vmap_method="broadcast_all")(values.astype(jnp.float32))
+    return jax.ffi.ffi_call(TARGET_NAME, out, vmap_method="broadcast_all")(values)
 
 
 def xla_sort_with_permutation(values):

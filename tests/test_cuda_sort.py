@@ -90,6 +90,13 @@ def test_cuda_kernel_refused_across_devices(monkeypatch):
         api.check_this_process(config)
 
 
+@pytest.mark.parametrize("values", [jnp.zeros((2, 513)), jnp.zeros((2, 8), jnp.bfloat16)],
+                         ids=["row_too_long", "bfloat16"])
+def test_kernel_call_refuses_what_it_cannot_sort(values):
+    with pytest.raises(ValueError, match="takes float32 rows of at most 512 values"):
+        cuda_sort.cuda_sort_with_permutation(values)
+
+
 def test_missing_nvcc_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(shutil, "which", lambda name: None)
     monkeypatch.setenv("CUDA_HOME", str(tmp_path))
