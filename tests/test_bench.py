@@ -2,10 +2,12 @@
 
 import json
 import pathlib
+import shutil
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
 
@@ -93,6 +95,25 @@ def test_diagnosis_tools_export_a_run_and_probe_its_policy(tmp_path):
     for r in records:
         assert r["eval/episode_return/seed_0"] == r["eval/episode_return"] and r["wall_s"] > 0
     assert (tmp_path / "exported" / "config.yaml").is_file()
+    # a second run of the same setting with seed 3 merges into one log of seeds 0 and 3
+    shutil.copytree(tmp_path / "run", tmp_path / "run3")
+    config = tmp_path / "run3" / "config.yaml"
+    config.write_text(config.read_text().replace("seed: 0", "seed: 3"))
+    log = tmp_path / "run3" / "metrics.jsonl"
+    lines = [json.loads(line) for line in log.read_text().splitlines()]
+    log.write_text("".join(json.dumps({**r, **({"eval/episode_return": r["eval/episode_return"] + 10}
+                                              if "eval/episode_return" in r else {})}) + "\n"
+                           for r in lines))
+    run("export_eval_log.py", str(tmp_path / "run"), str(tmp_path / "run3"), str(tmp_path / "merged"))
+    merged = [json.loads(line) for line in (tmp_path / "merged" / "metrics.jsonl").open()]
+    assert [r["env_steps"] for r in merged] == [1000, 1200]
+    for one, both in zip(records, merged):
+        assert both["eval/episode_return/seed_0"] == one["eval/episode_return"]
+        assert both["eval/episode_return/seed_3"] == 10 + one["eval/episode_return"]
+        assert both["eval/episode_return"] == pytest.approx(one["eval/episode_return"] + 5)
+        assert both["wall_s/seeds_0"] == both["wall_s/seeds_3"] == one["wall_s"]
+    sources = json.loads((tmp_path / "merged" / "sources.json").read_text())
+    assert [s["seeds"] for s in sources] == [[0], [3]]
     probe = subprocess.run([sys.executable, str(BENCH / "fall_probe.py"), str(tmp_path / "run"),
                             "--episodes", "4"], capture_output=True, text=True, timeout=300)
     assert probe.returncode == 0, probe.stderr[-3000:]
