@@ -135,7 +135,8 @@ class KDACConfig:
     sort_kernel: str = "xla"
     """How the free head's quantiles are sorted (eqs. 21-29): xla (jnp.sort, any backend) or cuda, a
     CUDA kernel of this package that sorts one row per warp (`kdac_jax.cuda_sort`; CUDA GPUs only,
-    built with nvcc on first use). Same order and the same values; only the speed differs."""
+    built with nvcc on first use). The order and values of jnp.sort (bench/sort_kernel.py checks
+    them on the GPU); a resume may switch it."""
     target_dtype: str = "float32"
     """Matmul dtype of the target critic's Monte-Carlo pass (eqs. 25-27), float32 or bfloat16; its
     quantiles are sorted and soft-maxed in float32 either way (docs/BENCHMARKS.md has the trade-off)."""
