@@ -4,7 +4,7 @@ XLA:GPU sorts rows of a few hundred values with a generic bitonic kernel, one ro
 update sorts 2B(1 + n) such rows for the target (eq. 25) and B for the loss (eq. 21), and those sorts
 were the largest kernels of an update's GPU profile. `csrc/row_sort.cu` sorts one row per warp with
 CUB's warp merge sort and returns the permutation beside the values. It is built with nvcc on first use
-(about 20 s; cached, keyed by the source and the jax version) and registered with XLA.
+(seconds; cached, keyed by the source, the jax version and the architectures) and registered with XLA.
 
 The sort is differentiable through its permutation (`make_sort`), as `jnp.sort` is, so the loss's
 sort of the online critic's outputs can use it too. It orders values as `jnp.sort` does (-0.0 ties
@@ -40,9 +40,9 @@ def cache_dir() -> pathlib.Path:
 
 
 def find_nvcc() -> str:
-    nvcc = shutil.which("nvcc")
-    home_nvcc = pathlib.Path(os.environ.get("CUDA_HOME", "/nonexistent")) / "bin" / "nvcc"
-    nvcc = nvcc or (str(home_nvcc) if home_nvcc.exists() else None)
+    home = os.environ.get("CUDA_HOME")
+    in_home = pathlib.Path(home, "bin", "nvcc") if home else None
+    nvcc = shutil.which("nvcc") or (str(in_home) if in_home and in_home.exists() else None)
     if nvcc is None:
         raise ConfigError("sort_kernel='cuda' is invalid here: building its kernel needs nvcc (the CUDA "
                           "compiler) on PATH or in $CUDA_HOME/bin; install the CUDA toolkit or use "
@@ -50,10 +50,13 @@ def find_nvcc() -> str:
     return nvcc
 
 
-def nvcc_command(nvcc: str, output: pathlib.Path, archs=None) -> list[str]:
+def target_archs() -> tuple[str, ...]:
+    return tuple(a for a in os.environ.get("KDAC_CUDA_ARCHS", "").split(",") if a) or DEFAULT_ARCHS
+
+
+def nvcc_command(nvcc: str, output: pathlib.Path) -> list[str]:
     """The compile line of the kernel library."""
-    archs = archs or tuple(a for a in os.environ.get("KDAC_CUDA_ARCHS", "").split(",") if a) \
-        or DEFAULT_ARCHS
+    archs = target_archs()
     gencode = [f"-gencode=arch=compute_{a},code=sm_{a}" for a in archs]
     gencode.append(f"-gencode=arch=compute_{archs[-1]},code=compute_{archs[-1]}")
     return [nvcc, "-O3", "-std=c++17", "-shared", "-Xcompiler", "-fPIC,-Wno-return-type",
@@ -62,7 +65,9 @@ def nvcc_command(nvcc: str, output: pathlib.Path, archs=None) -> list[str]:
 
 
 def library_path() -> pathlib.Path:
-    digest = hashlib.sha256(SOURCE.read_bytes() + jax.__version__.encode()).hexdigest()[:16]
+    """Keyed by the source, the jax version (its FFI headers) and the target architectures."""
+    key = SOURCE.read_bytes() + f"{jax.__version__} {','.join(target_archs())}".encode()
+    digest = hashlib.sha256(key).hexdigest()[:16]
     return cache_dir() / f"librow_sort-{digest}.so"
 
 

@@ -110,6 +110,10 @@ def test_compile_line_targets_the_archs_and_the_ffi_headers(monkeypatch, tmp_pat
     assert "-gencode=arch=compute_86,code=sm_86" in line and "-gencode=arch=compute_90,code=compute_90" in line
     assert f"-I{jax.ffi.include_dir()}" in line and str(cuda_sort.SOURCE) in line
     assert line[-2:] == ["-o", str(tmp_path / "lib.so")]
+    # a build for other architectures is another library, never a stale cache hit
+    other = cuda_sort.library_path()
+    monkeypatch.setenv("KDAC_CUDA_ARCHS", "90")
+    assert cuda_sort.library_path() != other
 
 
 @pytest.mark.skipif(shutil.which("nvcc") is None, reason="no nvcc on this machine")
