@@ -9,7 +9,8 @@ CUB's warp merge sort and returns the permutation beside the values. It is built
 The sort is differentiable through its permutation (`make_sort`), as `jnp.sort` is, so the loss's
 sort of the online critic's outputs can use it too. It orders values as `jnp.sort` does (-0.0 ties
 +0.0, NaN last) and breaks ties by column. The CPU path (`sort_kernel: xla`) stays the default and is
-what the GPU bench compares the kernel against (bench/sort_kernel.py).
+what the GPU bench compares the kernel against (bench/sort_kernel.py); the CPU tests drive `make_sort`
+with the same contract in plain XLA.
 """
 
 import ctypes
@@ -110,12 +111,6 @@ def cuda_sort_with_permutation(values):
                          f"not {values.dtype} rows of {values.shape[-1]}")
     out = (jax.ShapeDtypeStruct(values.shape, jnp.float32), jax.ShapeDtypeStruct(values.shape, jnp.int32))
     return jax.ffi.ffi_call(TARGET_NAME, out, vmap_method="broadcast_all")(values)
-
-
-def xla_sort_with_permutation(values):
-    """The same contract in plain XLA: a stable sort carrying the column index (the reference)."""
-    columns = jax.lax.broadcasted_iota(jnp.int32, values.shape, values.ndim - 1)
-    return jax.lax.sort((values, columns), dimension=values.ndim - 1, num_keys=1, is_stable=True)
 
 
 def make_sort(sort_with_permutation):

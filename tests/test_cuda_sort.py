@@ -14,7 +14,15 @@ import pytest
 from kdac_jax import cuda_sort, learner, losses
 from kdac_jax.config import ConfigError, make_config
 
-xla_sort = cuda_sort.make_sort(cuda_sort.xla_sort_with_permutation)
+
+
+def xla_sort_with_permutation(values):
+    """The kernel's contract in plain XLA: a stable sort carrying the column index."""
+    columns = jax.lax.broadcasted_iota(jnp.int32, values.shape, values.ndim - 1)
+    return jax.lax.sort((values, columns), dimension=values.ndim - 1, num_keys=1, is_stable=True)
+
+
+xla_sort = cuda_sort.make_sort(xla_sort_with_permutation)
 
 
 def awkward_rows():
@@ -30,7 +38,7 @@ def test_permutation_contract_orders_as_jnp_sort():
     """(values, permutation): the values jnp.sort gives (NaN last, -0.0 tied with +0.0), gathered
     from the input by the permutation, ties in column order."""
     x = awkward_rows()
-    ranked, permutation = cuda_sort.xla_sort_with_permutation(x)
+    ranked, permutation = xla_sort_with_permutation(x)
     np.testing.assert_array_equal(ranked, jnp.sort(x, axis=-1))  # NaNs compare equal here
     np.testing.assert_array_equal(jnp.take_along_axis(x, permutation, axis=-1), ranked)
     np.testing.assert_array_equal(jnp.sort(permutation, axis=-1), jnp.broadcast_to(
