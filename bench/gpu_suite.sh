@@ -23,6 +23,11 @@ for s in $sections; do
     seeds) for n in 1 3 5; do run "seeds_$n" 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --num_seeds "$n"; done ;;  # per-agent rate
     sweep_clip) run sweep_clip 200 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --num_seeds 3 --sweep "k_start/k_end=0.1/0.01,0/0" ;;  # KDAC + no-clip, 6 agents
     sort_kernel) run sort_kernel 150 sort_kernel.py ;;  # the CUDA row sort: same results as jnp.sort, then its time
+    fused_target) run fused_target 150 fused_target.py ;;  # the fused target kernel: same results as XLA, then its time
+    fused_64) run fused_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_kernel=cuda ;;
+    gpu_tests) echo "== gpu_tests"; (cd .. && timeout 240 python -m pytest -q -p no:cacheprovider tests/test_fused_target.py tests/test_cuda_sort.py 2>&1 | tail -n 30 | tee "$out/gpu_tests.log") ;;  # the tests that run only on a CUDA GPU
+    profile_scopes) for v in free:target_kernel=xla fused:target_kernel=cuda; do  # kernels by named scope: command buffers off, so each kernel names its HLO op
+        XLA_FLAGS="--xla_gpu_enable_command_buffer=" run "profile_${v%%:*}" 200 profile_update.py --seconds 6 --label "${v%%:*}" --set "${v#*:}"; done ;;
     cuda_sort_64) run cuda_sort_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set sort_kernel=cuda ;;
     monotone_64) run monotone_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set quantile_head=monotone ;;  # no sorts
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;

@@ -23,8 +23,10 @@ from kdac_jax.config import make_config
 from kdac_jax.trainer import make_train
 
 
-def kernel_summary(trace_file: pathlib.Path, num_updates: int, top: int) -> dict:
-    """Sums the trace's device-stream events by name; `num_updates` divides the launch count."""
+def kernel_summary(trace_file: pathlib.Path, num_updates: int, top: int, op_names=None) -> dict:
+    """Sums the trace's device-stream events by name; `num_updates` divides the launch count.
+    `op_names` (HLO instruction -> op_name metadata, `hlo_op_names`) attributes each kernel to the
+    named scope and operation it came from."""
     events = json.loads(gzip.decompress(trace_file.read_bytes()))["traceEvents"]
     process, thread = {}, {}
     for e in events:
@@ -46,7 +48,7 @@ def kernel_summary(trace_file: pathlib.Path, num_updates: int, top: int) -> dict
         if re.search(r"gpu|device", proc, re.I) and re.search(r"stream", lane, re.I):
             kernels[e["name"]][0] += 1
             kernels[e["name"]][1] += e.get("dur", 0.0)
-            scope = _scope(e.get("args", {}))
+            scope = _scope(e.get("args", {}), e["name"], op_names or {})
             scopes[scope][0] += 1
             scopes[scope][1] += e.get("dur", 0.0)
             if len(samples) < 20:
@@ -67,14 +69,43 @@ def kernel_summary(trace_file: pathlib.Path, num_updates: int, top: int) -> dict
 
 
 SCOPES = ("actor_update", "critic_update", "target_update", "bellman_target", "replay_sample",
-          "env_step", "sort", "adam")
+          "replay_insert", "env_step", "adam", "target_critic_pass", "target_sort_boltzmann",
+          "online_critic", "quantile_loss", "evaluate")
+"""The named scopes of the learner, agent and trainers (jax.named_scope)."""
 
 
-def _scope(args: dict) -> str:
-    """The innermost of our named scopes found in an event's op-name metadata ('?' if none)."""
-    text = " ".join(str(v) for v in args.values())
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """HLO instruction name -> its op_name metadata, from a compiled program's text; each name also
+    under its kernel spelling ('.' and '-' as '_'), which is how the trace names fused kernels."""
+    names = {}
+    for match in re.finditer(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", hlo_text, re.M):
+        names[match.group(1)] = match.group(2)
+        names[re.sub(r"[.\-]", "_", match.group(1))] = match.group(2)
+    return names
+
+
+def _op_name(args: dict, kernel: str, op_names: dict) -> str:
+    """The op_name of the instruction an event ran: its hlo_op (outside command buffers), else its
+    kernel name (fusions: 'input_reduce_fusion_6' or 'sort_93_0' for instruction sort.93)."""
+    for name in (args.get("hlo_op", ""), kernel, re.sub(r"_\d+$", "", kernel)):
+        if name in op_names:
+            return op_names[name]
+    return ""
+
+
+def _scope(args: dict, kernel: str = "", op_names=None) -> str:
+    """'innermost named scope[ (grad)]: operation' of an event, from its instruction's op-name
+    metadata when known, else from the event's own arguments ('?' if no scope is found)."""
+    op_name = _op_name(args, kernel, op_names or {})
+    text = op_name or " ".join(str(v) for v in args.values())
     found = [(text.rfind(s), s) for s in SCOPES if s in text]
-    return max(found)[1] if found else "?"
+    if not found:
+        return "?" if not op_name else f"?: {op_name.rsplit('/', 1)[-1]}"
+    scope = max(found)[1]
+    if not op_name:
+        return scope
+    grad = " (grad)" if "transpose(" in op_name else ""
+    return f"{scope}{grad}: {op_name.rsplit('/', 1)[-1]}"
 
 
 def main():
@@ -114,7 +145,8 @@ def main():
         for _ in range(args.profiled_chunks):
             carry, _ = block(chunk(carry))
     trace_file = next(trace_dir.rglob("perfetto_trace.json.gz"))
-    summary = kernel_summary(trace_file, args.profiled_chunks * updates_per_chunk, args.top)
+    op_names = hlo_op_names(chunk.as_text())
+    summary = kernel_summary(trace_file, args.profiled_chunks * updates_per_chunk, args.top, op_names)
     row = {"label": args.label, "env": args.env, "num_envs": args.num_envs,
            "updates_per_env_step": config.updates_per_env_step, "compile_s": compile_s, **setup,
            "updates_per_s": updates_per_s, "us_per_update": 1e6 / updates_per_s, **summary}
@@ -125,8 +157,10 @@ def main():
     for k in summary["top_kernels"][:12]:
         print(f"  {k['share']:6.1%} {k['us'] / max(args.profiled_chunks * updates_per_chunk, 1):7.1f} us/upd"
               f" x{k['launches']:6d}  {k['name'][:90]}")
-    for k in summary["scopes"]:
-        print(f"  scope {k['scope']:>15}: {k['share']:6.1%}, {k['launches'] / max(args.profiled_chunks * updates_per_chunk, 1):6.1f} launches/upd")
+    per_update = max(args.profiled_chunks * updates_per_chunk, 1)
+    for k in summary["scopes"][:40]:
+        print(f"  {k['us'] / per_update:7.1f} us/upd {k['share']:6.1%} x{k['launches'] / per_update:6.1f}"
+              f"  {k['scope']}")
     write_results(args.out, [row], "profile_update")
 
 

@@ -3,7 +3,8 @@ buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what 
 
   python bench/update_variants.py --base OLD/kdac_jax/learner.py --out FILE
 Variants: the current learner in float32, with `target_dtype=bfloat16`, with
-`quantile_head=monotone` (no sorts), on a CUDA GPU with `sort_kernel=cuda`, and, with --base, an
+`quantile_head=monotone` (no sorts), on a CUDA GPU with `sort_kernel=cuda` and with
+`target_kernel=cuda`, and, with --base, an
 earlier `learner.py` (loaded from its file; it must work with this checkout's other modules).
 """
 
@@ -92,8 +93,9 @@ def main():
                     dataclasses.replace(config, quantile_head="monotone"), args.obs_size,
                     args.action_size)}
     if jax.default_backend() == "gpu":
-        variants["cuda_sort"] = learner_lib.make_learner(
-            dataclasses.replace(config, sort_kernel="cuda"), args.obs_size, args.action_size)
+        for name, field in (("cuda_sort", "sort_kernel"), ("fused_target", "target_kernel")):
+            variants[name] = learner_lib.make_learner(
+                dataclasses.replace(config, **{field: "cuda"}), args.obs_size, args.action_size)
     if args.base:
         spec = importlib.util.spec_from_file_location("base_learner", args.base)
         base = importlib.util.module_from_spec(spec)

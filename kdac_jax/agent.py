@@ -125,8 +125,9 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
         return key, action, update_key
 
     def store(carry: TrainingCarry, transition) -> TrainingCarry:
-        return carry.replace(buffer=replay_buffer.insert(carry.buffer, transition),
-                             env_steps=carry.env_steps + config.num_envs)
+        with jax.named_scope("replay_insert"):
+            buffer = replay_buffer.insert(carry.buffer, transition)
+        return carry.replace(buffer=buffer, env_steps=carry.env_steps + config.num_envs)
 
     def sgd_step(train_state, batch, key, num_clipped, eta):
         if mesh is not None:  # each device computes the loss of its part of the batch

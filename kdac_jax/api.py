@@ -41,16 +41,18 @@ def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
 
 def check_this_process(config: config_lib.KDACConfig) -> None:
     """What only the running process can tell, before any compile: the devices exist, and the CUDA
-    sort kernel (sort_kernel=cuda) can run and is built."""
-    from kdac_jax import cuda_sort, sharding
+    kernels asked for (sort_kernel=cuda, target_kernel=cuda) can run and are built."""
+    from kdac_jax import cuda_sort, fused_target, sharding
 
     num_devices = sharding.resolve_num_devices(config)
-    if config.sort_kernel == "cuda":
+    for field, kernel in (("sort_kernel", cuda_sort), ("target_kernel", fused_target)):
+        if getattr(config, field) != "cuda":
+            continue
         if num_devices > 1:  # XLA would gather every sharded operand of the custom call
             raise config_lib.ConfigError(
-                f"sort_kernel='cuda' is invalid with {num_devices} devices: the kernel has no "
-                "partitioning rule; set num_devices=1 or sort_kernel=xla")
-        cuda_sort.ensure_available()
+                f"{field}='cuda' is invalid with {num_devices} devices: the kernel has no "
+                f"partitioning rule; set num_devices=1 or {field}=xla")
+        kernel.ensure_available()
 
 
 def train(config=None, run_dir=None, resume: bool = False, progress: bool = True,

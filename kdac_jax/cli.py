@@ -17,7 +17,7 @@ HELP_GROUPS = (("environment", "env"), ("devices and seeds", "num_devices"),
                ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
                ("logging, evaluation, checkpoints", "log_every"))
 CHOICES = {"backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
-           "sort_kernel": "{xla,cuda}", "quantile_head": "{free,monotone}",
+           "sort_kernel": "{xla,cuda}", "target_kernel": "{xla,cuda}", "quantile_head": "{free,monotone}",
            "act_with": "{target,online}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 
 

@@ -29,6 +29,12 @@ SORT_KERNELS = ("xla", "cuda")
 """How the free head's quantiles are sorted (`learner.quantile_sort`)."""
 CUDA_SORT_MAX_ROW = 512
 """Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/csrc/row_sort.cu`)."""
+TARGET_KERNELS = ("xla", "cuda")
+"""How the per-state part of the KL target is computed (`learner.make_learner`)."""
+FUSED_TARGET_MAX_ROW = 512
+"""Most quantiles the fused target kernel sorts a row (32 lanes x 16 keys, `csrc/fused_target.cu`)."""
+FUSED_TARGET_MAX_TILE_BYTES = 99 * 1024
+"""Its shared-memory tile of one state's sorted rows, 4 (1 + n) N bytes, fits every GPU from sm_86."""
 
 
 class ConfigError(ValueError):
@@ -137,6 +143,12 @@ class KDACConfig:
     CUDA kernel of this package that sorts one row per warp (`kdac_jax.cuda_sort`; CUDA GPUs only,
     built with nvcc on first use). The order and values of jnp.sort (bench/sort_kernel.py checks
     them on the GPU); a resume may switch it."""
+    target_kernel: str = "xla"
+    """How the per-state part of the KL target (eqs. 25, 27: each state's 1 + n rows sorted, the
+    Boltzmann softmax over the n sampled rows per sorted index) is computed: xla (any backend) or
+    cuda, one fused kernel of this package (`kdac_jax.fused_target`; CUDA GPUs only, built with nvcc
+    on first use; needs kl_regularization). Same values as xla up to the order of the softmax's sums
+    (bench/fused_target.py checks them on the GPU); a resume may switch it."""
     target_dtype: str = "float32"
     """Matmul dtype of the target critic's Monte-Carlo pass (eqs. 25-27), float32 or bfloat16; its
     quantiles are sorted and soft-maxed in float32 either way (docs/BENCHMARKS.md has the trade-off)."""
@@ -349,6 +361,17 @@ class KDACConfig:
                  f"must be <= {CUDA_SORT_MAX_ROW} with sort_kernel=cuda (the kernel's longest row)")
             need(not self.monotone_head, "sort_kernel",
                  "must be xla with quantile_head=monotone, whose quantiles need no sort")
+        need(self.target_kernel in TARGET_KERNELS, "target_kernel",
+             f"must be one of {', '.join(TARGET_KERNELS)}")
+        if self.target_kernel == "cuda":
+            need(self.kl_regularization, "target_kernel",
+                 "must be xla with kl_regularization false, whose target has no Boltzmann softmax")
+            need(self.num_quantiles <= FUSED_TARGET_MAX_ROW, "num_quantiles",
+                 f"must be <= {FUSED_TARGET_MAX_ROW} with target_kernel=cuda (the kernel's longest row)")
+            tile = 4 * (1 + self.mc_samples) * self.num_quantiles
+            need(tile <= FUSED_TARGET_MAX_TILE_BYTES, "mc_samples",
+                 f"must keep 4 (1 + mc_samples) num_quantiles <= {FUSED_TARGET_MAX_TILE_BYTES} bytes "
+                 f"with target_kernel=cuda (one state's rows in shared memory; here {tile})")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
              "must be float32 or bfloat16")
         need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from kdac_jax import cuda_sort, losses
+from kdac_jax import cuda_sort, fused_target, losses
 from kdac_jax.networks import init_params, make_networks
 from kdac_jax.replay_buffer import Transition
 
@@ -64,10 +64,29 @@ def quantile_sort(config):
     return losses.sort_quantiles
 
 
+def kl_target_from_pass(config, sort):
+    """Eq. 25 from the target critic's one pass over both states ([2B, 1 + n, N]: rows [0, B) at s,
+    [B, 2B) at s'), reward, discount and eta -> [B, N]: for target_kernel=cuda the per-state terms
+    come from the fused CUDA kernel in one call (checked and built here, before anything is
+    compiled), else from XLA's sort and reductions, one call per state (losses.kl_regularized_target)."""
+    if config.target_kernel != "cuda":
+        return lambda q, reward, discount, eta: losses.kl_regularized_target(
+            *jnp.split(q, 2), reward, discount, eta, sort)
+    fused_target.ensure_available()
+
+    def fused(q, reward, discount, eta):
+        anchor, boltzmann = fused_target.sorted_anchor_and_boltzmann(q, eta)
+        (anchor_s, _), (b_s, b_next) = jnp.split(anchor, 2), jnp.split(boltzmann, 2)
+        return losses.kl_target_from_terms(anchor_s, b_s, b_next, reward, discount)
+
+    return fused
+
+
 def make_learner(config, obs_size: int, action_size: int) -> Learner:
     actor, critic = make_networks(config, action_size)
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
     sort = quantile_sort(config)
+    kl_target = kl_target_from_pass(config, sort) if config.kl_regularization else None
 
     def critic_at_samples(params, obs, actions):
         """Critic at one state per row and n actions per row, computed in the dtype of `params`:
@@ -93,19 +112,23 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         # Column 0 of the s' rows is not in eq. 25; it costs 1 / (2n + 2) more rows and lets one
         # pass serve both states (docs/BENCHMARKS.md).
         anchors = lambda a, k: jnp.concatenate([a[:, None], sample_mc_actions(k, a, **mc)], axis=1)
-        q_s, q_next = jnp.split(critic_at_samples(
-            params, jnp.concatenate([batch.obs, batch.next_obs]),
-            jnp.concatenate([anchors(batch.action, key_s), anchors(next_action, key_next)])), 2)
-        return losses.kl_regularized_target(q_s, q_next, batch.reward, discount, eta, sort)
+        with jax.named_scope("target_critic_pass"):
+            q = critic_at_samples(params, jnp.concatenate([batch.obs, batch.next_obs]),
+                                  jnp.concatenate([anchors(batch.action, key_s),
+                                                   anchors(next_action, key_next)]))
+        with jax.named_scope("target_sort_boltzmann"):
+            return kl_target(q, batch.reward, discount, eta)
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped,
                     eta=config.eta):
         with jax.named_scope("bellman_target"):
             target = jax.lax.stop_gradient(
                 bellman_target(target_actor_params, target_critic_params, batch, key, eta))
-        quantiles = critic.apply(critic_params, batch.obs, batch.action)
-        loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped,
-                                                    config.huber_kappa, sort)
+        with jax.named_scope("online_critic"):
+            quantiles = critic.apply(critic_params, batch.obs, batch.action)
+        with jax.named_scope("quantile_loss"):
+            loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped,
+                                                        config.huber_kappa, sort)
         return loss, {"target_mean": jnp.mean(target)}
 
     def q_clip(critic_params, obs, action, num_clipped):

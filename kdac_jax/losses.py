@@ -55,6 +55,32 @@ def boltzmann_softmax(values, eta, axis):
     return jnp.sum(weights * values, axis=axis)
 
 
+def sorted_anchor_and_boltzmann(q, eta, sort=sort_quantiles):
+    """The per-state terms of eq. 25: each state's rows sorted, then its anchor row and the Boltzmann
+    softmax (eq. 27) over its n sampled rows per sorted quantile index.
+
+    Args:
+      q: [R, 1 + n, N] target-critic quantiles of R states, unsorted: column 0 at the state's anchor
+        action (a at s, a' at s'), columns 1..n at the n actions sampled around it (eq. 26).
+      eta: Boltzmann temperature (KL regularisation strength).
+      sort: the ascending sort along the last axis (`sort_quantiles`, `presorted`).
+    Returns:
+      ([R, N] sorted quantiles at the anchor, [R, N] B_eta theta_i(state)), indexed by sorted index.
+      `kdac_jax.fused_target.sorted_anchor_and_boltzmann` is this in one CUDA kernel.
+    """
+    chex.assert_rank(q, 3)
+    ranked = sort(q)
+    return ranked[:, 0], boltzmann_softmax(ranked[:, 1:], eta, axis=1)
+
+
+def kl_target_from_terms(anchor_s, b_s, b_next, reward, discount):
+    """Eq. 25 from its per-state terms: T_i = theta_i(s, a) - B_eta theta_i(s) + r + discount *
+    B_eta theta_i(s'), all indexed by sorted quantile index ([B, N], [B, N], [B, N], [B], [B])."""
+    chex.assert_equal_shape([anchor_s, b_s, b_next])
+    chex.assert_equal_shape_prefix([anchor_s, reward, discount], 1)
+    return anchor_s - b_s + reward[:, None] + discount[:, None] * b_next
+
+
 def kl_regularized_target(q_s, q_next, reward, discount, eta, sort=sort_quantiles):
     """KL-regularised distributional Bellman target, eq. 25 with eq. 27, per sorted quantile index.
 
@@ -79,11 +105,9 @@ def kl_regularized_target(q_s, q_next, reward, discount, eta, sort=sort_quantile
     """
     chex.assert_rank([q_s, q_next, reward, discount], [3, 3, 1, 1])
     chex.assert_equal_shape([q_s, q_next])
-    chex.assert_equal_shape_prefix([q_s, reward, discount], 1)
-    ranked_s, ranked_next = sort(q_s), sort(q_next)
-    b_s = boltzmann_softmax(ranked_s[:, 1:], eta, axis=1)
-    b_next = boltzmann_softmax(ranked_next[:, 1:], eta, axis=1)
-    return ranked_s[:, 0] - b_s + reward[:, None] + discount[:, None] * b_next
+    anchor_s, b_s = sorted_anchor_and_boltzmann(q_s, eta, sort)
+    _, b_next = sorted_anchor_and_boltzmann(q_next, eta, sort)
+    return kl_target_from_terms(anchor_s, b_s, b_next, reward, discount)
 
 
 def distributional_td_target(q_next, reward, discount, sort=sort_quantiles):

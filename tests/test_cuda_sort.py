@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import cuda_sort, learner, losses
+from kdac_jax import cuda_ffi, cuda_sort, learner, losses
 from kdac_jax.config import ConfigError, make_config
 
 
@@ -109,19 +109,19 @@ def test_missing_nvcc_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(shutil, "which", lambda name: None)
     monkeypatch.setenv("CUDA_HOME", str(tmp_path))
     with pytest.raises(ConfigError, match="needs nvcc"):
-        cuda_sort.find_nvcc()
+        cuda_ffi.find_nvcc(cuda_sort.FIELD)
 
 
 def test_compile_line_targets_the_archs_and_the_ffi_headers(monkeypatch, tmp_path):
     monkeypatch.setenv("KDAC_CUDA_ARCHS", "86,90")
-    line = cuda_sort.nvcc_command("nvcc", tmp_path / "lib.so")
+    line = cuda_ffi.nvcc_command("nvcc", cuda_sort.SOURCE, tmp_path / "lib.so")
     assert "-gencode=arch=compute_86,code=sm_86" in line and "-gencode=arch=compute_90,code=compute_90" in line
     assert f"-I{jax.ffi.include_dir()}" in line and str(cuda_sort.SOURCE) in line
     assert line[-2:] == ["-o", str(tmp_path / "lib.so")]
     # a build for other architectures is another library, never a stale cache hit
-    other = cuda_sort.library_path()
+    other = cuda_ffi.library_path(cuda_sort.SOURCE)
     monkeypatch.setenv("KDAC_CUDA_ARCHS", "90")
-    assert cuda_sort.library_path() != other
+    assert cuda_ffi.library_path(cuda_sort.SOURCE) != other
 
 
 @pytest.mark.skipif(shutil.which("nvcc") is None, reason="no nvcc on this machine")
@@ -130,6 +130,7 @@ def test_kernel_source_builds_and_exports_its_handler(monkeypatch, tmp_path):
     `ensure_available` registers; a second build finds it cached."""
     monkeypatch.setenv("KDAC_JAX_CACHE", str(tmp_path))
     monkeypatch.setenv("KDAC_CUDA_ARCHS", "90")
-    path = cuda_sort.build()
+    path = cuda_ffi.build(cuda_sort.SOURCE, cuda_sort.FIELD)
     assert path.parent == tmp_path and ctypes.CDLL(str(path)).KdacRowSort
-    assert cuda_sort.build() == path and [p.name for p in tmp_path.iterdir()] == [path.name]
+    assert cuda_ffi.build(cuda_sort.SOURCE, cuda_sort.FIELD) == path
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
