@@ -45,8 +45,10 @@ def check_this_process(config: config_lib.KDACConfig) -> None:
     from kdac_jax import cuda_sort, fused_target, sharding
 
     num_devices = sharding.resolve_num_devices(config)
-    for field, kernel in (("sort_kernel", cuda_sort), ("target_kernel", fused_target)):
-        if getattr(config, field) != "cuda":
+    kernels = {"sort_kernel": (config.sort_kernel, cuda_sort),
+               "target_kernel": (fused_target.resolve(config), fused_target)}
+    for field, (name, kernel) in kernels.items():
+        if name != "cuda":
             continue
         if num_devices > 1:  # XLA would gather every sharded operand of the custom call
             raise config_lib.ConfigError(
@@ -84,7 +86,9 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
             if summary.is_file():
                 return json.loads(summary.read_text())
         return runner.train(config, run_dir, resume=True, progress=progress, on_record=progress_fn)
-    if not isinstance(config, config_lib.KDACConfig):
+    if isinstance(config, config_lib.KDACConfig):
+        config = config.validate()  # a KDACConfig(...) built by hand has not been checked yet
+    else:
         config = config_lib.make_config(dict(config or {}))
     if run_dir is not None:
         run_dir = pathlib.Path(run_dir)

@@ -1,6 +1,7 @@
 """`python train.py`: every config field is a flag; bad input is a one-line error, exit code 2."""
 
 import argparse
+import pathlib
 import sys
 
 from kdac_jax import api
@@ -17,7 +18,7 @@ HELP_GROUPS = (("environment", "env"), ("devices and seeds", "num_devices"),
                ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
                ("logging, evaluation, checkpoints", "log_every"))
 CHOICES = {"backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
-           "sort_kernel": "{xla,cuda}", "target_kernel": "{xla,cuda}", "quantile_head": "{free,monotone}",
+           "sort_kernel": "{xla,cuda}", "target_kernel": "{auto,xla,cuda}", "quantile_head": "{free,monotone}",
            "act_with": "{target,online}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 
 
@@ -29,12 +30,28 @@ def _metavar(name: str, default) -> str:
     return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}[type(default)]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _env_asked(argv) -> str:
+    """The --env of a command line (the default's when none is given), read before the full parse
+    so that --help can show that env's preset values."""
+    early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    early.add_argument("--env", default=config_lib.KDACConfig().env)
+    return early.parse_known_args(argv)[0].env
+
+
+def _shown(value) -> str:
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(map(str, value)) + "]"
+    return str(value).lower() if isinstance(value, bool) else repr(value)
+
+
+def build_parser(env: str | None = None) -> argparse.ArgumentParser:
+    """The train.py parser; --help shows each field's default and, where `env`'s preset sets it,
+    the preset's value (`default 64; point_mass preset: 8`)."""
     parser = argparse.ArgumentParser(
         prog="train.py", allow_abbrev=False,
         description="Train KDAC on MJX environments. Each value comes from, last one winning: the "
-                    "paper's defaults (shown below), the env's preset (configs/<env>.yaml; fields "
-                    "marked 'preset'), --config FILE, then these flags. Values use YAML syntax.")
+                    "paper's defaults (shown below), the env's preset (configs/<env>.yaml; "
+                    "each field shows the chosen --env's preset value), --config FILE, then these flags. Values use YAML syntax.")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="YAML file of config fields applied over the env preset")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
@@ -45,15 +62,23 @@ def build_parser() -> argparse.ArgumentParser:
     docs = config_lib.field_docs()
     defaults = config_lib.KDACConfig()
     in_presets = config_lib.preset_fields()
+    env = env or defaults.env
+    try:
+        path = config_lib.preset_path(env)
+        preset = config_lib.load_yaml(path) if path.is_file() else {}
+    except config_lib.ConfigError:  # a damaged preset is reported when the run loads it
+        preset = {}
     starts = dict((first, title) for title, first in HELP_GROUPS)
     group = parser
     for name in config_lib.field_names():
         if name in starts:
             group = parser.add_argument_group(starts[name])
         default = getattr(defaults, name)
-        shown = "[" + ", ".join(map(str, default)) + "]" if isinstance(default, tuple) else (
-            str(default).lower() if isinstance(default, bool) else repr(default))
-        note = f"default {shown}" + ("; preset" if name in in_presets else "")
+        note = f"default {_shown(default)}"
+        if name in preset and name != "env":
+            note += f"; {env} preset: {_shown(preset[name])}"
+        elif name in in_presets:
+            note += "; set by some presets"
         group.add_argument(f"--{name}", metavar=_metavar(name, default), default=None,
                            help=f"{docs.get(name, '')} ({note})")
     return parser
@@ -65,7 +90,7 @@ def parse_overrides(args) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
+    parser = build_parser(_env_asked(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     import jax
     from absl import logging as absl_logging
@@ -80,7 +105,8 @@ def main(argv=None) -> int:
             config = _resume_config(args, overrides)
             run_dir = args.resume
             done_at = runner.finished_at(run_dir, config)
-            if done_at is not None:  # nothing to do: say so and change nothing
+            summarised = (pathlib.Path(run_dir) / "summary.json").is_file()
+            if done_at is not None and summarised:  # nothing to do: say so and change nothing
                 print(f"{run_dir}: finished at {done_at:,} of {config.end_env_steps:,} env steps; "
                       "nothing to do (pass a larger --total_steps to extend it)", file=sys.stderr)
                 return 0
@@ -97,13 +123,13 @@ def main(argv=None) -> int:
                                progress=not args.no_progress, exit_at_once=True)
     except (checkpoint.CheckpointError, runner.RunDirError) as err:
         return _bad_start(f"error: {err}", run_dir, args)
-    except jax.errors.JaxRuntimeError as err:
-        if "RESOURCE_EXHAUSTED" not in str(err):
+    except (jax.errors.JaxRuntimeError, MemoryError) as err:
+        if not is_out_of_memory(err):
             raise
         agents = f"sweep agents={config.num_members}, " if config.is_sweep else ""
         return _bad_start(f"error: out of memory for this run (num_envs={config.num_envs}, "
                           f"num_seeds={config.num_seeds}, {agents}buffer_size={config.buffer_size:,}, "
-                          f"batch_size={config.batch_size}): {str(err).splitlines()[0]}",
+                          f"batch_size={config.batch_size}): {(str(err) or type(err).__name__).splitlines()[0]}",
                           run_dir, args)
     except runner.NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -114,6 +140,13 @@ def main(argv=None) -> int:
         return EXIT_INTERRUPTED
     print(runner.final_line(summary))
     return 0
+
+
+def is_out_of_memory(err: BaseException) -> bool:
+    """Every form an allocation failure takes: host MemoryError, XLA's RESOURCE_EXHAUSTED, and the
+    INTERNAL errors whose text says "Out of memory" (as some device allocations report it)."""
+    text = str(err).lower()
+    return isinstance(err, MemoryError) or "resource_exhausted" in text or "out of memory" in text
 
 
 def _bad_start(message: str, run_dir, args) -> int:

@@ -8,6 +8,7 @@ import inspect
 import math
 import pathlib
 import re
+import struct
 import typing
 
 import yaml
@@ -19,6 +20,7 @@ PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gy
 
 
 INT32_MAX = 2**31 - 1
+FLOAT32_MAX = 3.4028234663852886e38
 HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
 SWEEPABLE = ("k_start", "k_end", "eta")
@@ -29,8 +31,8 @@ SORT_KERNELS = ("xla", "cuda")
 """How the free head's quantiles are sorted (`learner.quantile_sort`)."""
 CUDA_SORT_MAX_ROW = 512
 """Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/csrc/row_sort.cu`)."""
-TARGET_KERNELS = ("xla", "cuda")
-"""How the per-state part of the KL target is computed (`learner.make_learner`)."""
+TARGET_KERNELS = ("auto", "xla", "cuda")
+"""How the per-state part of the KL target is computed (`fused_target.resolve`)."""
 FUSED_TARGET_MAX_ROW = 512
 """Most quantiles the fused target kernel sorts a row (32 lanes x 16 keys, `csrc/fused_target.cu`)."""
 FUSED_TARGET_MAX_TILE_BYTES = 99 * 1024
@@ -66,8 +68,9 @@ class KDACConfig:
     """Every knob of a KDAC run. Defaults are the paper's (Tables II and III, ant preset)."""
 
     env: str = _state("ant")
-    """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), `point_mass`, or
-    gym:<id> for a gymnasium env stepped on the host (gym:HalfCheetah-v5, gym:BipedalWalker-v3...)."""
+    """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), one of the two cheap
+    local ones (`point_mass`, a 2-D reaching task; `cartpole`, balancing), or gym:<id> for a
+    gymnasium env stepped on the host (gym:HalfCheetah-v5, gym:BipedalWalker-v3...)."""
     backend: str = _state("mjx")
     """Physics backend for brax environments (mjx, generalized, positional, spring)."""
     num_envs: int = _state(64)
@@ -143,12 +146,14 @@ class KDACConfig:
     CUDA kernel of this package that sorts one row per warp (`kdac_jax.cuda_sort`; CUDA GPUs only,
     built with nvcc on first use). The order and values of jnp.sort (bench/sort_kernel.py checks
     them on the GPU); a resume may switch it."""
-    target_kernel: str = "xla"
+    target_kernel: str = "auto"
     """How the per-state part of the KL target (eqs. 25, 27: each state's 1 + n rows sorted, the
-    Boltzmann softmax over the n sampled rows per sorted index) is computed: xla (any backend) or
-    cuda, one fused kernel of this package (`kdac_jax.fused_target`; CUDA GPUs only, built with nvcc
-    on first use; needs kl_regularization). Same values as xla up to the order of the softmax's sums
-    (bench/fused_target.py checks them on the GPU); a resume may switch it."""
+    Boltzmann softmax over the n sampled rows per sorted index) is computed: xla (any backend), cuda,
+    one fused kernel of this package (`kdac_jax.fused_target`; one CUDA GPU, built with nvcc on first
+    use; needs kl_regularization), or auto: cuda where it can run (one CUDA GPU, nvcc or a cached
+    build, the kernel's sizes), else xla. Same values as xla up to the order of the softmax's sums
+    (bench/fused_target.py checks them on the GPU; docs/BENCHMARKS.md has the speed); a resume may
+    switch it."""
     target_dtype: str = "float32"
     """Matmul dtype of the target critic's Monte-Carlo pass (eqs. 25-27), float32 or bfloat16; its
     quantiles are sorted and soft-maxed in float32 either way (docs/BENCHMARKS.md has the trade-off)."""
@@ -246,8 +251,11 @@ class KDACConfig:
                 except ValueError:
                     raise ConfigError(f"sweep={self.sweep!r} is invalid: {point!r} is not "
                                       "a number (or numbers separated by /)") from None
-            if len({tuple(p.values()) for p in points}) < len(points):
-                raise ConfigError(f"sweep={self.sweep!r} is invalid: axis {names_text} repeats a value")
+            # the agents compute in float32: two values equal there would be one setting twice
+            if len({tuple(struct.unpack("f", struct.pack("f", v))[0] for v in p.values())
+                    for p in points}) < len(points):
+                raise ConfigError(f"sweep={self.sweep!r} is invalid: axis {names_text} repeats a value"
+                                  " (values equal in float32, the dtype the agents compute in, count as one)")
             settings = [{**setting, **point} for setting in settings for point in points]
         return settings
 
@@ -305,6 +313,8 @@ class KDACConfig:
         for field in (f.name for f in dataclasses.fields(self)):
             value = getattr(self, field)
             need(not isinstance(value, float) or math.isfinite(value), field, "must be finite")
+            need(not isinstance(value, float) or abs(value) <= FLOAT32_MAX, field,
+                 "must be finite in float32 (|value| <= 3.4e38), the dtype it is computed in")
         for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
                       "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes",
                       "checkpoint_every", "keep_checkpoints", "num_seeds"):
@@ -345,6 +355,10 @@ class KDACConfig:
         need(self.warmup_env_steps * self.num_envs < self.total_steps, "warmup_steps",
              f"must be < total_steps={self.total_steps} once rounded up to whole vectorised steps "
              f"({self.warmup_env_steps * self.num_envs} with num_envs={self.num_envs})")
+        need(self.run_name in ("",) or (self.run_name not in (".", "..") and "/" not in self.run_name
+                                        and "\\" not in self.run_name and "\0" not in self.run_name),
+             "run_name", "must be one plain folder name (no '/', '\\', '.' or '..'; empty for "
+             "<env>-s<seed>-<time>)")
         need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
              "must be one of mjx, generalized, positional, spring")
         if self.host_env:  # one agent on the default device
@@ -401,8 +415,11 @@ def is_host_env(name: str) -> bool:
 
 
 def setting_label(setting: dict[str, float]) -> str:
-    """A sweep setting's name, also its folder: `k_start=0.1_k_end=0.01` ('default' if empty)."""
-    return "_".join(f"{name}={value:g}" for name, value in setting.items()) or "default"
+    """A sweep setting's name, also its folder: `k_start=0.1_k_end=0.01` ('default' if empty). Each
+    value as %g where that is exact, else its full repr, so that different settings never share a
+    name (0.1234561 and 0.1234562 are `eta=0.1234561` and `eta=0.1234562`)."""
+    shown = lambda v: f"{v:g}" if float(f"{v:g}") == v else repr(float(v))
+    return "_".join(f"{name}={shown(value)}" for name, value in setting.items()) or "default"
 
 
 def _check_types(config: KDACConfig) -> None:
@@ -448,9 +465,12 @@ def field_docs() -> dict[str, str]:
 
 
 def parse_value(name: str, text: str):
-    """Parses a command-line string for field `name` into its typed value (YAML syntax)."""
+    """Parses a command-line string for field `name` into its typed value: YAML syntax, except that
+    a text field takes the text as given (`exp #3`, `null`, `2024` are names, not YAML)."""
     if name not in field_names():
         raise ConfigError(f"unknown config field {name!r}; known fields: {', '.join(field_names())}")
+    if typing.get_type_hints(KDACConfig)[name] is str:
+        return text
     try:
         value = _yaml_load(text)
     except yaml.YAMLError as err:

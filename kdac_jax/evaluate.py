@@ -11,6 +11,7 @@ import argparse
 import ctypes.util
 import importlib.util
 import json
+import math
 import os
 import pathlib
 import sys
@@ -101,11 +102,43 @@ def report(scores: dict) -> str:
     lines = [f"{scores['run_dir']} at env step {scores['env_steps']:,}, "
              f"{scores['episodes']} deterministic episodes per agent:"]
     for agent in scores["agents"]:
+        bias = agent["eval/q_bias"]
+        bias_text = (f"Q bias {bias:.2f} (over {agent['eval/q_bias_states']:.0f} states)"
+                     if bias is not None and math.isfinite(bias) else
+                     "Q bias n/a (no state had an exact discounted return: no episode ended by "
+                     "termination, and every state was too close to the time limit)")
         lines.append(f"  {agent['agent']}: return {agent['eval/episode_return']:.2f} +- "
                      f"{agent['eval/episode_return_std']:.2f}, episode length "
-                     f"{agent['eval/episode_length']:.0f}, Q bias {agent['eval/q_bias']:.2f} "
-                     f"(over {agent['eval/q_bias_states']:.0f} states)")
+                     f"{agent['eval/episode_length']:.0f}, {bias_text}")
     return "\n".join(lines)
+
+
+def strict_json(value):
+    """`value` with every NaN or infinity as None, so that json.dumps writes strict JSON (null)."""
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+MAX_EPISODES = 10_000
+"""Most evaluation episodes per agent (they run in parallel, one env each)."""
+
+
+def _writable_file(path: str) -> str | None:
+    """Why `path` cannot be written as a file (None if it can)."""
+    target = pathlib.Path(path)
+    if target.is_dir():
+        return "it is a directory"
+    parent = target.parent if str(target.parent) else pathlib.Path(".")
+    if not parent.is_dir():
+        return f"its folder {str(parent)!r} does not exist"
+    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        return "it is not writable"
+    return None
 
 
 def rollout_frames(run_dir, steps: int = 200, step: int | None = None, seed_index: int = 0,
@@ -222,11 +255,34 @@ def main(argv=None) -> int:
     for name in ("episodes", "video_steps"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name} {getattr(args, name)} is invalid: must be >= 1")
+    if args.episodes is not None and args.episodes > MAX_EPISODES:
+        parser.error(f"--episodes {args.episodes} is invalid: must be <= {MAX_EPISODES:,} "
+                     "(the episodes of an agent run in parallel, one env each)")
+    if args.seed is not None and not 0 <= args.seed < 2**63:
+        parser.error(f"--seed {args.seed} is invalid: must be in [0, 2**63)")
+    for name in ("json", "video"):
+        why = getattr(args, name) and _writable_file(getattr(args, name))
+        if why:
+            parser.error(f"--{name} {getattr(args, name)!r} cannot be written: {why}")
     if not (pathlib.Path(args.run_dir) / "config.yaml").is_file():
         print(f"error: {args.run_dir!r} holds no run (no config.yaml)", file=sys.stderr)
         return 2
 
+    from absl import logging as absl_logging
+
     from kdac_jax import checkpoint, config as config_lib
+
+    absl_logging.set_verbosity(absl_logging.ERROR)  # Orbax's read-only and sharding chatter
+    if args.video:
+        try:
+            agents = config_lib.from_dict(config_lib.load_yaml(
+                pathlib.Path(args.run_dir) / "config.yaml")).num_seeds
+        except config_lib.ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        if not 0 <= args.seed_index < agents:
+            parser.error(f"--seed_index {args.seed_index} is invalid: this run has {agents} "
+                         f"seed(s), 0 to {agents - 1}")
 
     try:
         scores = score(args.run_dir, args.episodes, args.step, args.seed)
@@ -235,7 +291,7 @@ def main(argv=None) -> int:
         return 2
     print(report(scores))
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(scores, indent=2))
+        pathlib.Path(args.json).write_text(json.dumps(strict_json(scores), indent=2, allow_nan=False))
     if args.video:
         if gl_note:
             print(f"note: {gl_note}", file=sys.stderr)

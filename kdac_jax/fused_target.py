@@ -13,6 +13,8 @@ jnp.sort's (a zero comes out as +0.0, a NaN as the canonical NaN), the softmax d
 order of its sums (bench/fused_target.py checks both on the GPU).
 """
 
+import shutil
+
 import jax
 import jax.numpy as jnp
 
@@ -28,6 +30,19 @@ def ensure_available() -> None:
     """Checks that this process can run the kernel (a CUDA backend), then builds and registers it.
     Raises ConfigError naming what is missing, before anything is compiled."""
     cuda_ffi.ensure_available(SOURCE, TARGET_NAME, "KdacFusedTarget", FIELD)
+
+
+def resolve(config) -> str:
+    """The target kernel a run uses: config.target_kernel, with auto resolved in this process to cuda
+    where the kernel can run (a KL target, one CUDA device, nvcc or an existing build, its sizes),
+    else xla."""
+    if config.target_kernel != "auto":
+        return config.target_kernel
+    fits = (config.num_quantiles <= FUSED_TARGET_MAX_ROW and
+            4 * (1 + config.mc_samples) * config.num_quantiles <= FUSED_TARGET_MAX_TILE_BYTES)
+    runs_here = (jax.default_backend() == "gpu" and (config.num_devices or jax.local_device_count()) == 1
+                 and (shutil.which("nvcc") is not None or cuda_ffi.library_path(SOURCE).exists()))
+    return "cuda" if config.kl_regularization and fits and runs_here else "xla"
 
 
 def sorted_anchor_and_boltzmann(q, eta):

@@ -68,8 +68,9 @@ def kl_target_from_pass(config, sort):
     """Eq. 25 from the target critic's one pass over both states ([2B, 1 + n, N]: rows [0, B) at s,
     [B, 2B) at s'), reward, discount and eta -> [B, N]: for target_kernel=cuda the per-state terms
     come from the fused CUDA kernel in one call (checked and built here, before anything is
-    compiled), else from XLA's sort and reductions, one call per state (losses.kl_regularized_target)."""
-    if config.target_kernel != "cuda":
+    compiled), else from XLA's sort and reductions, one call per state (losses.kl_regularized_target).
+    target_kernel=auto takes the kernel where it can run (`fused_target.resolve`)."""
+    if fused_target.resolve(config) != "cuda":
         return lambda q, reward, discount, eta: losses.kl_regularized_target(
             *jnp.split(q, 2), reward, discount, eta, sort)
     fused_target.ensure_available()

@@ -75,6 +75,15 @@ class WandbLog:
         self._run.finish()
 
 
+def incomplete_tail(run_dir) -> int:
+    """Bytes after the last newline of a run's metrics.jsonl: an unfinished line (0 if none)."""
+    path = pathlib.Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return 0
+    data = path.read_bytes()
+    return len(data) - (data.rfind(b"\n") + 1)
+
+
 def read_metrics(run_dir, on_bad_line=None) -> list[dict]:
     """The records of a run's metrics.jsonl, in order: JSON objects with an integer `env_steps`.
 

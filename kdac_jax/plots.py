@@ -185,8 +185,10 @@ def main(argv=None):
     parser.add_argument("--sweep", action="append", default=[], metavar="RUN_DIR",
                         help="a sweep's run directory: one group per setting, named by it")
     parser.add_argument("--threshold", type=float, default=None, help="return for steps-to-threshold")
-    parser.add_argument("--out", default="plots", help="folder for the PNG files")
+    parser.add_argument("--out", default="plots", help="folder for the PNG files (default: plots)")
     args = parser.parse_args(argv)
+    if pathlib.Path(args.out).exists() and not pathlib.Path(args.out).is_dir():
+        parser.error(f"--out {args.out!r} is a file; it must name a folder (made if missing)")
     groups = {}
     for item in args.group:
         label, _, dirs = item.partition("=")
@@ -196,11 +198,14 @@ def main(argv=None):
         if missing:
             parser.error(f"no metrics.jsonl in {', '.join(missing)}")
         groups[label] = dirs.split(",")
+    several = len(args.sweep) > 1
     for sweep_dir in args.sweep:
         settings = sorted(p.parent for p in pathlib.Path(sweep_dir).glob("sweep/*/metrics.jsonl"))
         if not settings:
             parser.error(f"--sweep {sweep_dir!r}: no sweep/<setting>/metrics.jsonl there")
-        groups.update({setting.name: [str(setting)] for setting in settings})
+        # with several sweeps a setting's name is prefixed by its sweep's, so equal names stay apart
+        name = lambda setting: f"{pathlib.Path(sweep_dir).name}/{setting.name}" if several else setting.name
+        groups.update({name(setting): [str(setting)] for setting in settings})
     if not groups:
         parser.error("give at least one --group or --sweep")
     out = pathlib.Path(args.out)

@@ -62,13 +62,12 @@ class SettingLogs:
         for label, log in self.logs.items():
             log.write(env_steps, setting_part(metrics, label, self.logs))
 
-    def summaries(self, records: list[dict], env_steps: int, finished: bool) -> dict:
+    def summaries(self, records: list[dict], env_steps: int, finished: bool, ended: str) -> dict:
         out = {}
         for label, path in self.dirs.items():
             part = [setting_part(r, label, self.dirs) for r in records]
-            out[label] = summarize(path, part, env_steps, finished)
-            if finished:
-                write_summary(path, out[label])
+            out[label] = summarize(path, part, env_steps, finished, ended)
+            write_summary(path, out[label])
         return out
 
     def close(self):

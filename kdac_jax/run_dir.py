@@ -27,6 +27,10 @@ from kdac_jax.metrics_log import read_metrics
 LOCK_FILE = ".lock"
 SETTING_FILE = "setting.json"  # marks sweep/<setting>/ as part of a sweep's run dir
 _held: dict[str, object] = {}  # run dirs this process owns -> their open lock files
+_created: set[str] = set()  # run dirs this process made (the only ones its clean-up may remove)
+RUN_FILES = {"config.yaml", "metrics.jsonl", "tb", "checkpoints", LOCK_FILE, "summary.json",
+             "unrestorable_checkpoints", "sweep", "config.yaml.tmp", "metrics.jsonl.tmp"}
+"""What a run dir of this package holds; a folder with anything else is not one."""
 
 
 class RunDirError(RuntimeError):
@@ -96,15 +100,17 @@ def never_ran(run_dir) -> bool:
 def new_run_dir(config) -> pathlib.Path:
     """Creates this run's directory, owned by this process, with its resolved config.
 
-    Refuses a dir that holds a run; one where nothing was trained yet (stopped while compiling)
-    is started again in place.
+    Refuses a dir that holds a run, and an existing non-empty folder that is not a run dir of this
+    package (its files are the user's); a run dir where nothing was trained yet (stopped while
+    compiling) is started again in place.
     """
     env = config.env.replace(":", "-")  # gym:Ant-v5 -> gym-Ant-v5
     name = config.run_name or f"{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = pathlib.Path(config.output_dir) / name
     cannot = lambda err: RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}")
     try:
-        holds_run = run_dir.is_dir() and any(run_dir.iterdir()) and not never_ran(run_dir)
+        entries = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else []
+        holds_run = bool(entries) and not never_ran(run_dir)
         missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
     except OSError as err:  # e.g. a name too long for the file system
         raise cannot(err) from None
@@ -112,6 +118,15 @@ def new_run_dir(config) -> pathlib.Path:
     if holds_run:
         raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
                           "resume it with --resume, or pick another --run_name / --output_dir")
+    foreign = [name for name in entries if name not in RUN_FILES]
+    if foreign or (entries and "config.yaml" not in entries):
+        shown = ", ".join(foreign[:5] or entries[:5]) + (", ..." if len(foreign or entries) > 5 else "")
+        raise RunDirError(f"output directory {str(run_dir)!r} exists and holds files that are not a "
+                          f"run ({shown}); nothing was changed: pick another --run_name / "
+                          "--output_dir, or empty it")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"output directory {str(run_dir)!r} is a file, not a folder; pick another "
+                          "--run_name / --output_dir")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -121,6 +136,8 @@ def new_run_dir(config) -> pathlib.Path:
             except OSError:
                 continue
         raise cannot(err) from None
+    if missing:
+        _created.add(str(run_dir.resolve()))
     claim(run_dir)
     try:
         write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
@@ -138,9 +155,15 @@ def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     if not (run_dir / "config.yaml").is_file():
         raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
     if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
+        _refuse_logs_without_checkpoint(run_dir)
         saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))
     else:
         saved = checkpoint.load_config(run_dir)
+    swept = sorted({name for setting in saved.sweep_settings() for name in setting} & set(overrides))
+    if swept:
+        raise config_lib.ConfigError(
+            f"--{swept[0]} cannot be given with --resume here: the run sweeps {swept[0]} "
+            f"(sweep={saved.sweep!r}), so one value would be recorded and have no effect")
     requested = config_lib.from_dict({**config_lib.to_dict(saved), **overrides})
     checkpoint.check_compatible(saved, requested)
 
@@ -152,13 +175,33 @@ def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     return requested
 
 
+def _refuse_logs_without_checkpoint(run_dir: pathlib.Path) -> None:
+    """A run dir that trained but lost its checkpoints (checkpoints/ missing or not a folder, or a
+    summary.json of an ended run beside an empty one) is refused: restarting it from scratch would
+    rewrite what it logged. A run stopped before its first checkpoint (an empty checkpoints/ folder,
+    no summary) starts again from env step 0, as a new run with its seed would."""
+    logged = read_metrics(run_dir)
+    ended = (run_dir / "summary.json").exists()
+    where = checkpoint.checkpoint_dir(run_dir)
+    if not logged and not ended or where.is_dir() and not ended:
+        return
+    why = ("checkpoints/ is missing" if not where.exists() else
+           "checkpoints is not a folder" if not where.is_dir() else
+           "checkpoints/ holds no complete checkpoint, yet summary.json says the run ended")
+    reach = f" to env step {logged[-1]['env_steps']:,}" if logged else ""
+    raise RunDirError(f"--resume {str(run_dir)!r}: its log holds {len(logged)} records{reach} but "
+                      f"there is no checkpoint to resume from ({why}); nothing was changed: restore "
+                      "checkpoints/, or start a new run with another --run_name")
+
+
 def remove_if_never_ran(run_dir) -> None:
     """Deletes a run dir this process made when nothing was trained in it (a run that failed to
-    start leaves no directory behind)."""
+    start leaves no directory behind); a folder that existed before this process is never removed."""
     run_dir = pathlib.Path(run_dir)
-    if run_dir.is_dir() and never_ran(run_dir):
+    if str(run_dir.resolve()) in _created and run_dir.is_dir() and never_ran(run_dir):
         release(run_dir)
         shutil.rmtree(run_dir)
+        _created.discard(str(run_dir.resolve()))
 
 
 def part_of_sweep(run_dir) -> None:
@@ -209,16 +252,17 @@ def finished_at(run_dir, config) -> int | None:
     return step if step is not None and step >= config.end_env_steps else None
 
 
-def summarize(run_dir, records: list[dict], env_steps: int, finished: bool) -> dict:
+def summarize(run_dir, records: list[dict], env_steps: int, finished: bool, ended: str) -> dict:
     """The summary of a run from its whole log: times summed over every segment (resumes
-    included), the last evaluation."""
+    included), the last evaluation, and how its last segment ended (`ended`: "finished", "stopped
+    by SIGTERM", "diverged: ...", "cannot write: ...")."""
     last = records[-1] if records else {}
     evals = [r for r in records if "eval/episode_return" in r]
     return {"env_steps": env_steps, "wall_s": last.get("wall_s", 0.0),
             "compile_s": last.get("training/compile_s", 0.0),
             "eval/episode_return": evals[-1]["eval/episode_return"] if evals else None,
             "eval_env_steps": evals[-1]["env_steps"] if evals else None,
-            "finished": finished, "run_dir": str(run_dir)}
+            "finished": finished, "ended": ended, "run_dir": str(run_dir)}
 
 
 def write_summary(run_dir, summary: dict) -> None:

@@ -19,9 +19,9 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from kdac_jax import checkpoint
+from kdac_jax import checkpoint, fused_target
 from kdac_jax import config as config_lib
-from kdac_jax.metrics_log import MetricsLog, WandbLog, read_metrics
+from kdac_jax.metrics_log import MetricsLog, WandbLog, incomplete_tail, read_metrics
 from kdac_jax.records import SettingLogs, by_setting
 from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_config,
                               summarize, write_atomic, write_setting_dirs, write_summary)
@@ -48,6 +48,22 @@ def _keep_metrics_up_to(run_dir, env_steps: int) -> list[dict]:
     identically) and returns the kept ones."""
     kept = [r for r in read_metrics(run_dir) if r["env_steps"] <= env_steps]
     write_atomic(pathlib.Path(run_dir) / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+    return kept
+
+
+def _keep_resumed_log(run_dir, step: int) -> list[dict]:
+    """`_keep_metrics_up_to` the resumed checkpoint, saying what a damaged log lost: an unfinished
+    last line, and records between the log's end and the checkpoint (which are not trained again)."""
+    tail = incomplete_tail(run_dir)
+    kept = _keep_metrics_up_to(run_dir, step)
+    if tail:
+        _say(f"warning: metrics.jsonl ended in an incomplete line ({tail} bytes); it was dropped, "
+             f"the {len(kept)} complete records up to the checkpoint are kept")
+    last = kept[-1]["env_steps"] if kept else 0
+    if last < step:
+        _say(f"warning: metrics.jsonl stops at env step {last:,}, before the checkpoint resumed at "
+             f"{step:,}: the records in between are missing from the log, and wall_s / compile_s "
+             f"from here on count only the segments it holds")
     return kept
 
 
@@ -92,16 +108,28 @@ class _Ready:
     compile_s: float
 
 
+def _target_kernel_note(config) -> str:
+    kernel = "the fused CUDA kernel" if fused_target.resolve(config) == "cuda" else "XLA"
+    return kernel + (" (target_kernel=auto)" if config.target_kernel == "auto" else "")
+
+
 def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     """Setup: builds the jitted functions, restores the newest good checkpoint (resume) or runs the
     warmup, and compiles every chunk length and the evaluation ahead of time."""
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)
+    if config.kl_regularization:
+        _say(f"KL target's sorts and softmax: {_target_kernel_note(config)}")
     carry = trainer.init(initial_key(config))
     if resume and checkpoint.latest_step(run_dir) is None:
-        resume = False  # no checkpoint yet: the run restarts from scratch
+        resume = False  # stopped before its first checkpoint: the run restarts from scratch
+        logged = len(read_metrics(run_dir))
         _keep_metrics_up_to(run_dir, 0)
+        if logged:
+            _say(f"no checkpoint had been saved (the run stopped before its first, checkpoint_every="
+                 f"{config.checkpoint_every:,}): training again from the start; its {logged} log "
+                 "records are written again as it goes")
     # The chunks and the evaluation compile in threads (XLA releases the GIL) while the warmup
     # compiles and runs: 33 s instead of 45 s for the three on the GPU (docs/BENCHMARKS.md).
     shapes = abstract_like(carry)
@@ -114,7 +142,7 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
                 moved.parent.mkdir(exist_ok=True)
                 os.replace(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
                 _say(f"warning: {reason}; moved it to {moved}, resuming from checkpoint {step}")
-            earlier = _keep_metrics_up_to(run_dir, int(np.max(carry.env_steps)))
+            earlier = _keep_resumed_log(run_dir, int(np.max(carry.env_steps)))
         lengths = config.chunk_lengths(int(np.max(carry.env_steps)) if resume else
                                        config.warmup_env_steps * config.num_envs)
         compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in sorted(set(lengths))}
@@ -167,13 +195,14 @@ class _Sinks:
                              eval=self.last_eval or "-")
         return record
 
-    def summary(self, records: list[dict], env_steps: int) -> dict:
-        """The run's summary (written, with each setting's, once the run has finished)."""
-        summary = summarize(self.run_dir, records, env_steps,
-                            finished=env_steps >= self.config.end_env_steps)
-        if self.settings is not None:
-            summary["settings"] = self.settings.summaries(records, env_steps, summary["finished"])
-        if summary["finished"]:
+    def summary(self, records: list[dict], env_steps: int, ended: str) -> dict:
+        """The run's summary, written with each setting's however the run ended (`ended`), once it
+        has anything to summarise (a log record): the run dir then says what happened."""
+        finished = env_steps >= self.config.end_env_steps
+        summary = summarize(self.run_dir, records, env_steps, finished, ended)
+        if records:
+            if self.settings is not None:
+                summary["settings"] = self.settings.summaries(records, env_steps, finished, ended)
             write_summary(self.run_dir, summary)
         return summary
 
@@ -198,6 +227,7 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     carry, earlier, end_steps = ready.carry, ready.earlier, config.end_env_steps
     env_steps = int(np.max(carry.env_steps))
     saved_at = env_steps if ready.resumed else None  # env step of the newest checkpoint on disk
+    stop.saved = ready.resumed
     # wall_s and compile_s of a record count the whole run: earlier segments (before a resume) too
     wall_offset = (earlier[-1].get("wall_s") or 0.0) if earlier else 0.0
     compile_offset = (earlier[-1].get("training/compile_s") or 0.0) if earlier else 0.0
@@ -226,18 +256,32 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
             records.append(sinks.record(env_steps, env_steps - before, metrics))
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
+                stop.saved = True
         if saved_at != env_steps:  # stopped early (a signal, max_chunks): keep where it got to
             saved_at = checkpointer.save(carry)
     except OSError as err:  # the disk filled up, the folder went away: what is on disk stays valid
+        _try_summary(sinks, records, env_steps, f"cannot write: {err.strerror or err}")
         raise RunDirError(f"cannot write to run directory {str(run_dir)!r}: {err.strerror or err}; "
                           f"{_kept(saved_at)}") from err
+    except NonFiniteError as err:
+        _try_summary(sinks, records, env_steps, f"diverged: {err}")
+        raise
     finally:
         sinks.close()
         checkpointer.close()
     if stop.signum:
+        sinks.summary(records, env_steps, f"stopped by {signal.Signals(stop.signum).name}")
         _say(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}")
         raise Stopped(stop.signum)
-    return sinks.summary(records, env_steps)
+    return sinks.summary(records, env_steps, "finished")
+
+
+def _try_summary(sinks, records, env_steps, ended: str) -> None:
+    """The summary of a run that cannot go on, where the disk still takes it."""
+    try:
+        sinks.summary(records, env_steps, ended)
+    except OSError:
+        pass
 
 
 def _warn_about(config) -> None:
@@ -281,7 +325,8 @@ def _duration(seconds: float) -> str:
 
 
 class _StopRequests:
-    """SIGINT (Ctrl-C) and SIGTERM (what batch schedulers send) while a run trains: the first asks
+    """SIGINT (Ctrl-C), SIGTERM (what batch schedulers send) and SIGHUP (the terminal or ssh session
+    closed) while a run trains: the first asks
     the loop to stop after the current chunk (logged and checkpointed), a second stops at once.
 
     Before training starts (compiling, warming up, restoring) nothing of the run is saved yet, so
@@ -291,10 +336,10 @@ class _StopRequests:
     of the run dir is written atomically, so stopping at any moment loses nothing already written.
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # SIGHUP: a closed terminal or ssh session
 
     def __init__(self, exit_at_once: bool):
-        self.signum, self.training, self._previous = None, False, {}
+        self.signum, self.training, self.saved, self._previous = None, False, False, {}
         self.exit_at_once = exit_at_once
         if threading.current_thread() is threading.main_thread():
             self._previous = {s: signal.signal(s, self._first) for s in self.SIGNALS}
@@ -309,7 +354,8 @@ class _StopRequests:
              "(Ctrl-C again stops at once and keeps the last saved one)")
 
     def _second(self, signum, frame):
-        self._exit(signum, "stopped at once: the last saved checkpoint is kept")
+        self._exit(signum, "stopped at once: the last saved checkpoint is kept" if self.saved
+                   else "stopped at once: no checkpoint had been saved yet")
 
     def _exit(self, signum, message):
         print(message, file=sys.stderr, flush=True)

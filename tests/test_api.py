@@ -10,7 +10,7 @@ import pytest
 
 import kdac_jax
 from kdac_jax import checkpoint
-from kdac_jax.config import ConfigError
+from kdac_jax.config import ConfigError, KDACConfig
 from kdac_jax.metrics_log import read_metrics
 
 from conftest import TINY
@@ -50,4 +50,14 @@ def test_api_refuses_bad_input_before_writing(tmp_path):
         kdac_jax.train({**SMALL, "num_envs": 0}, run_dir=tmp_path / "bad")
     with pytest.raises(ConfigError, match="resume=True needs the run_dir"):
         kdac_jax.train({}, resume=True)
+    assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("fields, message", [({"eta": -1.0}, "eta=-1.0 is invalid"),
+                                             ({"mc_samples": 0}, "mc_samples=0 is invalid")])
+def test_a_hand_built_config_is_validated_at_entry(tmp_path, fields, message):
+    """KDACConfig(...) skips validation; train() does it before anything is compiled or written."""
+    config = KDACConfig(**{**SMALL, **fields})
+    with pytest.raises(ConfigError, match=message):
+        kdac_jax.train(config, run_dir=tmp_path / "bad")
     assert not (tmp_path / "bad").exists()

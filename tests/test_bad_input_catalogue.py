@@ -93,8 +93,39 @@ def bad_log_line(folder: pathlib.Path, line: bytes) -> pathlib.Path:
     return folder / "run"
 
 
+def user_folder(folder: pathlib.Path) -> pathlib.Path:
+    """A folder of the user's own files (no run in it) where a run is asked to go."""
+    (folder / "mydata" / "sub").mkdir(parents=True)
+    write(folder / "mydata" / "notes.txt", "mine")
+    write(folder / "mydata" / "sub" / "results.csv", "1,2,3\n")
+    return folder
+
+
+def without_checkpoints(folder: pathlib.Path, as_file: bool) -> pathlib.Path:
+    """The finished run with checkpoints/ deleted, or replaced by a file."""
+    shutil.rmtree(folder / "run" / "checkpoints")
+    if as_file:
+        write(folder / "run" / "checkpoints", "")
+    return folder / "run"
+
+
 # (id, extra args or a function of the case's folder returning them, expected message)
 CASES = [
+    ("output_dir_holds_user_files",
+     lambda d: ["--output_dir", str(user_folder(d)), "--run_name", "mydata"],
+     "mydata' exists and holds files that are not a run (notes.txt, sub); nothing was changed"),
+    ("run_name_with_separator", ["--run_name", "../escape"],
+     "run_name='../escape' is invalid: must be one plain folder name"),
+    ("run_name_dot_dot", ["--run_name", ".."], "run_name='..' is invalid: must be one plain folder name"),
+    ("sweep_values_equal_in_float32", ["--sweep", "eta=0.5,0.50000001"],
+     "axis eta repeats a value (values equal in float32"),
+    ("eta_beyond_float32", ["--eta", "1e300"], "eta=1e+300 is invalid: must be finite in float32"),
+    ("resume_checkpoints_replaced_by_a_file",
+     lambda d: ["--resume", str(without_checkpoints(d, as_file=True))],
+     "but there is no checkpoint to resume from (checkpoints is not a folder); nothing was changed"),
+    ("resume_finished_run_without_checkpoints",
+     lambda d: ["--resume", str(without_checkpoints(d, as_file=False))],
+     "but there is no checkpoint to resume from (checkpoints/ is missing)"),
     ("unknown_env", ["--env", "antt"], "env='antt' is unknown; available: ant,"),
     ("unknown_flag", ["--etaa", "1"], "unrecognized arguments: --etaa"),
     ("misspelt_flag", ["--num_env", "4"], "unrecognized arguments: --num_env"),
@@ -149,7 +180,7 @@ CASES = [
     ("output_dir_holds_run", lambda d: ["--output_dir", str(d), "--run_name", "run"],
      "already holds a run"),
     ("run_name_is_a_file", lambda d: ["--output_dir", str(d), "--run_name", write(d / "f", "x").name],
-     "cannot write run directory"),
+     "f' is a file, not a folder; pick another --run_name"),
     ("run_name_too_long", ["--run_name", "r" * 300], "cannot write run directory"),
     ("config_is_a_directory", lambda d: ["--config", str(d)], "is a directory, not a YAML file"),
     ("config_not_utf8", lambda d: ["--config", str(write_bytes(d / "c.yaml", b"eta: \xff\n"))],
@@ -174,7 +205,8 @@ CASES = [
 ]
 
 
-THROUGH_THE_SCRIPT = ["unknown_flag", "zero_eta", "resume_incompatible", "output_dir_holds_run"]
+THROUGH_THE_SCRIPT = ["unknown_flag", "zero_eta", "resume_incompatible", "output_dir_holds_run",
+                      "output_dir_holds_user_files"]
 
 
 def check_refused(case, finished_run, tmp_path, launch):

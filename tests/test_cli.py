@@ -40,7 +40,14 @@ def test_help_documents_every_flag():
     assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
     assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
     assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
-    assert "(default 1.0; preset)" in " ".join(proc.stdout.split())  # eta: the presets set it
+    assert "(default 1.0; ant preset: 1.0)" in " ".join(proc.stdout.split())  # the default env's
+
+
+def test_help_shows_the_chosen_envs_preset_values_and_every_local_env():
+    proc = run_cli("--env", "point_mass", "--help")
+    text = " ".join(proc.stdout.split())
+    assert proc.returncode == 0 and "(default 64; point_mass preset: 8)" in text  # num_envs
+    assert "`point_mass`" in text and "`cartpole`" in text
 
 
 def test_tiny_run_writes_config_logs_checkpoints_and_summary(tmp_path):

@@ -113,3 +113,20 @@ def test_unclipped_from_is_where_eq_23_reaches_zero():
     assert tiny_config(num_quantiles=200, k_start=0.1, k_end=0.01).unclipped_from() is None
     assert tiny_config(num_quantiles=4, k_start=0.1, k_end=0.01).unclipped_from() == 0.0
     assert tiny_config(num_quantiles=25, k_start=0.1, k_end=0.0).unclipped_from() is None
+
+
+@pytest.mark.parametrize("text", ["exp #3", "null", "~", "2024", "yes", "[a]"])
+def test_text_fields_take_the_text_as_given(text):
+    assert parse_value("run_name", text) == text
+    assert make_config({"env": "point_mass", "run_name": text}).run_name == text
+
+
+def test_sweep_settings_never_share_a_folder():
+    """Values that %g would print alike get their exact repr; values equal in float32 are refused."""
+    from kdac_jax.config import setting_label
+
+    config = make_config({"env": "point_mass", "sweep": "eta=0.1234561,0.1234562,2"})
+    labels = [setting_label(s) for s in config.sweep_settings()]
+    assert labels == ["eta=0.1234561", "eta=0.1234562", "eta=2"]
+    with pytest.raises(ConfigError, match="repeats a value .values equal in float32"):
+        make_config({"env": "point_mass", "sweep": "eta=0.1,0.100000001"})

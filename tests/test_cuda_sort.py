@@ -76,6 +76,7 @@ def test_losses_take_the_sort_they_are_given():
     np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.skipif(jax.default_backend() == "gpu", reason="the refusal of a process without a CUDA backend")
 def test_cuda_kernel_refused_without_a_cuda_gpu():
     """On the CPU, sort_kernel=cuda stops at make_learner (before any compile) with what to use."""
     config = make_config({"env": "point_mass", "num_quantiles": 8, "mc_samples": 2,

@@ -53,6 +53,13 @@ def test_evaluate_repeats_the_logged_final_evaluation_and_films_it(two_seed_run,
     (["{run}", "--video", "out.avi"], "--video 'out.avi' must end in .gif or .mp4"),
     (["{tmp}/nothing"], "holds no run (no config.yaml)"),
     (["{run}", "--step", "7"], "checkpoint 7 in"),
+    (["{run}", "--episodes", "1000000000"], "--episodes 1000000000 is invalid: must be <= 10,000"),
+    (["{run}", "--seed", str(2**64)], f"--seed {2**64} is invalid: must be in [0, 2**63)"),
+    (["{run}", "--json", "{tmp}/no/such/s.json"], "/no/such/s.json' cannot be written: its folder"),
+    (["{run}", "--json", "{tmp}"], "cannot be written: it is a directory"),
+    (["{run}", "--video", "{tmp}/no/v.gif"], "/no/v.gif' cannot be written: its folder"),
+    (["{run}", "--video", "{tmp}/v.gif", "--seed_index", "5"],
+     "--seed_index 5 is invalid: this run has 2 seed(s), 0 to 1"),
 ])
 def test_bad_input_is_refused_with_a_message(two_seed_run, tmp_path, args, message):
     proc = _cli(*[a.format(run=two_seed_run, tmp=tmp_path) for a in args])
@@ -68,3 +75,12 @@ def test_gl_guard_turns_a_missing_library_into_a_note(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "egl")
     monkeypatch.setattr(evaluate.ctypes.util, "find_library", lambda name: f"lib{name}.so.1")
     assert evaluate.check_gl() is None and os.environ["MUJOCO_GL"] == "egl"
+
+
+def test_an_unmeasurable_q_bias_is_explained_and_written_as_null(tmp_path):
+    scores = {"run_dir": "r", "env_steps": 10, "episodes": 2, "agents": [
+        {"agent": "seed 0", "eval/episode_return": 1.0, "eval/episode_return_std": 0.0,
+         "eval/episode_length": 5.0, "eval/q_bias": float("nan"), "eval/q_bias_states": 0.0}]}
+    assert "Q bias n/a (no state had an exact discounted return" in evaluate.report(scores)
+    text = json.dumps(evaluate.strict_json(scores), allow_nan=False)
+    assert json.loads(text)["agents"][0]["eval/q_bias"] is None and "NaN" not in text

@@ -61,7 +61,7 @@ def test_target_from_terms_is_kl_regularized_target():
 
 
 @pytest.mark.parametrize("fields, message", [
-    ({"target_kernel": "triton"}, "target_kernel='triton' is invalid: must be one of xla, cuda"),
+    ({"target_kernel": "triton"}, "target_kernel='triton' is invalid: must be one of auto, xla, cuda"),
     ({"target_kernel": "cuda", "kl_regularization": False},
      "target_kernel='cuda' is invalid: must be xla with kl_regularization false"),
     ({"target_kernel": "cuda", "num_quantiles": 600}, "num_quantiles=600 is invalid: must be <= 512"),
@@ -156,3 +156,22 @@ def test_update_with_the_kernel_equals_the_xla_update():
                                                     state.target_critic_params, batch,
                                                     jax.random.PRNGKey(2)))
     np.testing.assert_allclose(targets[1], targets[0], rtol=1e-6, atol=1e-6)
+
+
+def test_auto_takes_the_kernel_only_where_it_can_run(monkeypatch):
+    """target_kernel=auto (the default) is the XLA path on this CPU, for a no-KL run, for sizes the
+    kernel refuses and across devices; on one CUDA GPU with nvcc it is the kernel."""
+    config = make_config({"env": "point_mass"})
+    assert config.target_kernel == "auto"
+    assert fused_target.resolve(dataclasses.replace(config, target_kernel="xla")) == "xla"
+    if not ON_GPU:
+        assert fused_target.resolve(config) == "xla"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/nvcc")
+    assert fused_target.resolve(config) == "cuda"
+    assert fused_target.resolve(dataclasses.replace(config, kl_regularization=False)) == "xla"
+    assert fused_target.resolve(dataclasses.replace(config, num_quantiles=512, mc_samples=50)) == "xla"
+    assert fused_target.resolve(dataclasses.replace(config, num_devices=2)) == "xla"
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    monkeypatch.setenv("KDAC_JAX_CACHE", "/nonexistent-kdac-cache")
+    assert fused_target.resolve(config) == "xla"

@@ -113,3 +113,21 @@ def test_steps_to_threshold_bars_use_the_seeds_that_reach_it(tmp_path, monkeypat
     monkeypatch.setattr(matplotlib.axes.Axes, "bar", bar)
     plots.plot_steps_to_threshold({"A": [run]}, 5.0, tmp_path / "s.png")
     assert bars == {"labels": ["A"], "means": [150.0], "stds": [50.0]}  # seeds at 200 and 100
+
+
+def test_out_naming_a_file_is_refused_and_equal_setting_names_of_two_sweeps_stay_apart(tmp_path,
+                                                                                      monkeypatch):
+    run = fake_run(tmp_path / "a", {0: [1, 2, 3]})
+    (tmp_path / "file").write_text("mine")
+    bad = subprocess.run([sys.executable, "-m", "kdac_jax.plots", "--group", f"x={run}", "--out",
+                          str(tmp_path / "file")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "is a file; it must name a folder" in bad.stderr
+    assert (tmp_path / "file").read_text() == "mine"
+    for sweep in ("A", "B"):
+        fake_run(tmp_path / sweep / "sweep" / "eta=1", {0: [1, 2, 3]})
+    seen = {}
+    monkeypatch.setattr(plots, "plot_learning_curves", lambda groups, path: seen.update(groups) or path)
+    monkeypatch.setattr(plots, "plot_q_bias", lambda groups, path: path)
+    plots.main(["--sweep", str(tmp_path / "A"), "--sweep", str(tmp_path / "B"), "--out",
+                str(tmp_path / "p")])
+    assert sorted(seen) == ["A/eta=1", "B/eta=1"]

@@ -5,7 +5,9 @@ a full disk and device memory."""
 import errno
 import hashlib
 import json
+import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -235,4 +237,95 @@ def test_out_of_device_memory_names_the_sizes_and_leaves_no_run_dir(tmp_path, mo
     assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "m"]) == cli.EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert "error: out of memory for this run (num_envs=4, num_seeds=1, buffer_size=2,000" in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_a_stop_in_the_last_chunk_leaves_a_summary_and_the_resume_has_nothing_to_do(tmp_path):
+    """SIGTERM while the last chunk trains: every step is done and saved, and summary.json says the
+    run finished and how it ended; a later --resume changes nothing."""
+    config = tiny_config(**SMALL, total_steps=1130, eval_every=1000, checkpoint_every=400,
+                         output_dir=str(tmp_path), run_name="last")
+    run_dir = runner.new_run_dir(config)
+
+    def on_record(record):
+        if record["env_steps"] >= config.end_env_steps:  # the last chunk has run, not yet saved
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(runner.Stopped):
+        runner.train(config, run_dir, progress=False, on_record=on_record)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["finished"] and summary["ended"] == "stopped by SIGTERM"
+    assert summary["env_steps"] == config.end_env_steps == checkpoint.latest_step(run_dir)
+    before = hashes(run_dir)
+    again = train("--resume", str(run_dir))
+    assert again.returncode == 0 and "nothing to do" in again.stderr, again.stderr
+    assert hashes(run_dir) == before
+
+
+def test_a_finished_run_without_its_summary_gets_it_back_on_resume(finished, tmp_path):
+    """A run dir from before summaries were written at every stop: all steps done, no summary."""
+    shutil.copytree(finished[0], tmp_path / "r")
+    (tmp_path / "r" / "summary.json").unlink()
+    again = train("--resume", str(tmp_path / "r"))
+    assert again.returncode == 0, again.stderr
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["finished"] and summary["ended"] == "finished" and summary["env_steps"] == 1132
+
+
+def test_sighup_saves_like_sigterm_and_the_summary_says_so(tmp_path):
+    proc = start(*LONG, "--output_dir", str(tmp_path), "--run_name", "h")
+    wait_for_records(tmp_path / "h", 2, proc)
+    proc.send_signal(signal.SIGHUP)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGHUP, err
+    assert "interrupted: saved checkpoint" in err and "Traceback" not in err
+    summary = json.loads((tmp_path / "h" / "summary.json").read_text())
+    assert not summary["finished"] and summary["ended"] == "stopped by SIGHUP"
+    assert summary["env_steps"] == checkpoint.latest_step(tmp_path / "h")
+
+
+def test_a_failed_start_never_removes_a_folder_it_did_not_make(tmp_path, monkeypatch, capsys):
+    """A run dir left by an attempt stopped while compiling (config.yaml only) is started again in
+    place; when that start fails, the folder stays: this process did not make it."""
+    def make_train(config):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 1.00TiB")
+
+    earlier = tmp_path / "m"
+    earlier.mkdir()
+    (earlier / "config.yaml").write_text("env: point_mass\n")
+    monkeypatch.setattr(runner, "make_train", make_train)
+    assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "m"]) == cli.EXIT_BAD_INPUT
+    assert "error: out of memory" in capsys.readouterr().err
+    assert earlier.is_dir() and (earlier / "config.yaml").is_file()
+
+
+def test_a_log_cut_mid_line_keeps_every_complete_record_and_says_what_was_lost(tmp_path):
+    flags = cli_flags(**SMALL, total_steps=3000, log_every=200, eval_every=1000, checkpoint_every=2400)
+    first = train(*flags, "--output_dir", str(tmp_path), "--run_name", "r")
+    assert first.returncode == 0, first.stderr
+    log = tmp_path / "r" / "metrics.jsonl"
+    data = log.read_bytes()
+    cut = data.index(b"\n", len(data) // 2) + 1 + 20  # 20 bytes into a line past the middle
+    log.write_bytes(data[:cut])
+    complete = read_metrics(tmp_path / "r")
+    again = train("--resume", str(tmp_path / "r"), "--total_steps", "3400")
+    assert again.returncode == 0, again.stderr
+    assert "incomplete line (20 bytes); it was dropped" in again.stderr
+    assert f"metrics.jsonl stops at env step {complete[-1]['env_steps']:,}" in again.stderr
+    records = read_metrics(tmp_path / "r")
+    assert records[:len(complete)] == complete  # every complete record is kept, unchanged
+    assert records[-1]["env_steps"] == 3400
+
+
+@pytest.mark.parametrize("error", [
+    jax.errors.JaxRuntimeError("INTERNAL: Failed to allocate 16.0GiB: Out of memory"),
+    MemoryError()], ids=["internal_out_of_memory", "host_memory_error"])
+def test_every_form_of_out_of_memory_is_a_clear_error(tmp_path, monkeypatch, capsys, error):
+    def make_train(config):
+        raise error
+
+    monkeypatch.setattr(runner, "make_train", make_train)
+    assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "m"]) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.count("error: out of memory for this run (num_envs=4") == 1 and "Traceback" not in err
     assert not (tmp_path / "m").exists()

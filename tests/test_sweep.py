@@ -122,6 +122,9 @@ def test_a_sweep_logs_each_setting_as_a_multi_seed_run_and_loads_its_agents(tmp_
     with pytest.raises(RunDirError, match="is one setting of the sweep in"):
         runner.new_run_dir(dataclasses.replace(config, output_dir=str(run_dir / "sweep"),
                                                run_name=labels[0]))
+    with pytest.raises(ConfigError, match="--k_start cannot be given with --resume here: the run "
+                                          "sweeps k_start"):
+        runner.resume_config(run_dir, {"k_start": 0.5, "total_steps": 2000})
 
 
 def test_an_interrupted_sweep_resumes_to_the_same_logs(tmp_path):
