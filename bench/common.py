@@ -57,6 +57,28 @@ def timed_compile(jitted, *args):
     return compiled, time.perf_counter() - t
 
 
+def median_seconds(fn, x, repeats) -> float:
+    """Median wall time of `fn(x)` over `repeats` calls, after one call to compile and settle."""
+    import statistics
+
+    fn(x).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn(x).block_until_ready()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def add_update_shape_arguments(parser, loops_help: str) -> None:
+    """--batch_size, --mc_samples, --num_quantiles (the paper's sizes) and --loops / --repeats."""
+    parser.add_argument("--batch_size", type=int, default=256)
+    parser.add_argument("--mc_samples", type=int, default=50)
+    parser.add_argument("--num_quantiles", type=int, default=200)
+    parser.add_argument("--loops", type=int, default=50, help=loops_help)
+    parser.add_argument("--repeats", type=int, default=20)
+
+
 def block(tree):
     return jax.block_until_ready(tree)
 

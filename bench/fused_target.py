@@ -10,7 +10,7 @@ path from the critic's output to the [B, N] target. Without a CUDA GPU it stops 
 """
 
 import argparse
-import statistics
+import pathlib
 import sys
 import time
 
@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from common import write_results
+from common import add_update_shape_arguments, median_seconds, write_results
 from kdac_jax import fused_target, losses
 
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))
 from test_fused_target import awkward_quantiles  # noqa: E402  (the tests' awkward data)
 
 
@@ -58,23 +58,9 @@ def check(q, reward, discount, eta) -> dict:
             "vmap_equal": v_ok}
 
 
-def median_seconds(fn, x, repeats) -> float:
-    fn(x).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn(x).block_until_ready()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--batch_size", type=int, default=256)
-    parser.add_argument("--mc_samples", type=int, default=50)
-    parser.add_argument("--num_quantiles", type=int, default=200)
-    parser.add_argument("--loops", type=int, default=50, help="targets per timed call (a scan)")
-    parser.add_argument("--repeats", type=int, default=20)
+    add_update_shape_arguments(parser, "targets per timed call (a scan)")
     parser.add_argument("--out", default="bench/results/fused_target.json")
     args = parser.parse_args()
     t = time.perf_counter()

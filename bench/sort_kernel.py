@@ -9,14 +9,13 @@ the median time of each sort alone over those shapes. Without a CUDA GPU it stop
 """
 
 import argparse
-import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from common import write_results
+from common import add_update_shape_arguments, median_seconds, write_results
 from kdac_jax import cuda_sort
 
 
@@ -49,23 +48,9 @@ def check(values) -> dict:
             "vmap_equal": bool(jnp.array_equal(batched.reshape(values.shape), ranked, equal_nan=True))}
 
 
-def median_seconds(fn, x, repeats) -> float:
-    fn(x).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn(x).block_until_ready()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--batch_size", type=int, default=256)
-    parser.add_argument("--mc_samples", type=int, default=50)
-    parser.add_argument("--num_quantiles", type=int, default=200)
-    parser.add_argument("--loops", type=int, default=50, help="sorts per timed call (a scan)")
-    parser.add_argument("--repeats", type=int, default=20)
+    add_update_shape_arguments(parser, "sorts per timed call (a scan)")
     parser.add_argument("--out", default="bench/results/sort_kernel.json")
     args = parser.parse_args()
     t = time.perf_counter()

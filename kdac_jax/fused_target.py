@@ -13,13 +13,11 @@ jnp.sort's (a zero comes out as +0.0, a NaN as the canonical NaN), the softmax d
 order of its sums (bench/fused_target.py checks both on the GPU).
 """
 
-import shutil
-
 import jax
 import jax.numpy as jnp
 
 from kdac_jax import cuda_ffi
-from kdac_jax.config import FUSED_TARGET_MAX_ROW, FUSED_TARGET_MAX_TILE_BYTES
+from kdac_jax.config import FUSED_TARGET_MAX_ROW, FUSED_TARGET_MAX_TILE_BYTES, ConfigError
 
 SOURCE = cuda_ffi.CSRC / "fused_target.cu"
 TARGET_NAME = "kdac_fused_target"
@@ -34,15 +32,21 @@ def ensure_available() -> None:
 
 def resolve(config) -> str:
     """The target kernel a run uses: config.target_kernel, with auto resolved in this process to cuda
-    where the kernel can run (a KL target, one CUDA device, nvcc or an existing build, its sizes),
-    else xla."""
+    where the kernel can run (a KL target, one CUDA device, the kernel's sizes, and a build of it:
+    cached, or made now with nvcc), else xla."""
     if config.target_kernel != "auto":
         return config.target_kernel
     fits = (config.num_quantiles <= FUSED_TARGET_MAX_ROW and
             4 * (1 + config.mc_samples) * config.num_quantiles <= FUSED_TARGET_MAX_TILE_BYTES)
-    runs_here = (jax.default_backend() == "gpu" and (config.num_devices or jax.local_device_count()) == 1
-                 and (shutil.which("nvcc") is not None or cuda_ffi.library_path(SOURCE).exists()))
-    return "cuda" if config.kl_regularization and fits and runs_here else "xla"
+    one_gpu = (jax.default_backend() == "gpu" and
+               (config.num_devices or jax.local_device_count()) == 1)
+    if not (config.kl_regularization and fits and one_gpu):
+        return "xla"
+    try:
+        cuda_ffi.build(SOURCE, FIELD)
+    except (ConfigError, RuntimeError, OSError):  # no nvcc, or it could not build the kernel here
+        return "xla"
+    return "cuda"
 
 
 def sorted_anchor_and_boltzmann(q, eta):

@@ -21,6 +21,8 @@ from tqdm import tqdm
 
 from kdac_jax import checkpoint, fused_target
 from kdac_jax import config as config_lib
+from kdac_jax.envs import LOCAL_ENVS, make_vector_env
+from kdac_jax.evaluation import make_action_baseline
 from kdac_jax.metrics_log import MetricsLog, WandbLog, incomplete_tail, read_metrics
 from kdac_jax.records import SettingLogs, by_setting
 from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_config,
@@ -220,6 +222,8 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
         jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
     start = time.time()
     _warn_about(config)
+    if config.env in LOCAL_ENVS and not resume:
+        _say(_random_baseline_line(config))
     ready = _prepare(config, run_dir, resume, start)
     stop.training = True
     checkpointer = checkpoint.Checkpointer(run_dir, config)
@@ -297,6 +301,16 @@ def _warn_about(config) -> None:
                  f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on"
                  f"{f' (sweep setting {config_lib.setting_label(setting)})' if setting else ''}; "
                  "at N = 25 the ant preset did not learn where N = 100 did (docs/RESULTS.md)")
+
+
+def _random_baseline_line(config) -> str:
+    """What uniform random actions score on a cheap local env, scored as the evaluation scores (a
+    second of compile): the scale against which the run's evaluations say it learns."""
+    venv = make_vector_env(dataclasses.replace(config, num_envs=config.eval_episodes))
+    returns, _ = jax.jit(make_action_baseline(venv))(jax.random.PRNGKey(config.seed), True)
+    return (f"uniform random actions score {float(np.mean(returns)):.1f} on {config.env} "
+            f"(mean of {config.eval_episodes} episodes of at most {config.episode_length} steps); "
+            "the evaluations below are on the same scale")
 
 
 def _say(line: str) -> None:

@@ -23,6 +23,21 @@ def pytest_configure(config):
     config._kdac_suite_cache = os.environ[SUITE_CACHE_VAR]
 
 
+SLOW_MODULES = {"test_mjx_smoke", "test_notebooks", "test_faults", "test_run_lifecycle",
+                "test_bad_input_catalogue", "test_gym", "test_sweep", "test_seeds", "test_bench",
+                "test_evaluate", "test_api", "test_checkpoint", "test_sharding", "test_packaging",
+                "test_trainer", "test_wandb"}
+"""Modules that train real runs (subprocesses, MJX, notebooks): `pytest -m "not slow"` leaves them out."""
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        if item.module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+
+
 def pytest_unconfigure(config):
     made = getattr(config, "_kdac_suite_cache", None)
     if made:

@@ -55,6 +55,7 @@ def test_tiny_run_writes_config_logs_checkpoints_and_summary(tmp_path):
                    "--eta", "0.7")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1].startswith("done: 600 env steps")
+    assert "uniform random actions score" in proc.stderr and "on point_mass (mean of" in proc.stderr
     run = tmp_path / "r"
     saved = yaml.safe_load((run / "config.yaml").read_text())
     assert saved["seed"] == 3 and saved["eta"] == 0.7 and saved["num_quantiles"] == 4

@@ -130,3 +130,9 @@ def test_sweep_settings_never_share_a_folder():
     assert labels == ["eta=0.1234561", "eta=0.1234562", "eta=2"]
     with pytest.raises(ConfigError, match="repeats a value .values equal in float32"):
         make_config({"env": "point_mass", "sweep": "eta=0.1,0.100000001"})
+
+
+def test_the_demo_preset_clips_a_quantile_all_run_long():
+    """The point_mass demo's own preset never hits K = 0 (no 'clips no quantile' warning)."""
+    config = make_config({"env": "point_mass"})
+    assert config.unclipped_from() is None and int(config.k_end * config.num_quantiles) >= 1

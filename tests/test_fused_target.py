@@ -14,6 +14,8 @@ import pytest
 from kdac_jax import cuda_ffi, fused_target, learner, losses
 from kdac_jax.config import ConfigError, make_config
 
+from conftest import np_boltzmann
+
 ON_GPU = jax.default_backend() == "gpu"
 
 
@@ -33,10 +35,7 @@ def awkward_quantiles(seed, states, rows, width):
 def reference_terms(q, eta):
     """Sorted row 0 and the Boltzmann softmax over rows 1.. per sorted index, in float64 NumPy."""
     ranked = np.sort(q.astype(np.float64), axis=-1)
-    x = eta * ranked[:, 1:]
-    w = np.exp(x - x.max(axis=1, keepdims=True))
-    w /= w.sum(axis=1, keepdims=True)
-    return ranked[:, 0], np.sum(w * ranked[:, 1:], axis=1)
+    return ranked[:, 0], np_boltzmann(ranked[:, 1:], eta, axis=1)
 
 
 @pytest.mark.parametrize("eta", [0.1, 1.0, 20.0])
@@ -160,18 +159,22 @@ def test_update_with_the_kernel_equals_the_xla_update():
 
 def test_auto_takes_the_kernel_only_where_it_can_run(monkeypatch):
     """target_kernel=auto (the default) is the XLA path on this CPU, for a no-KL run, for sizes the
-    kernel refuses and across devices; on one CUDA GPU with nvcc it is the kernel."""
+    kernel refuses, across devices and where the kernel cannot be built; on one CUDA GPU with a
+    build of the kernel it is the kernel."""
     config = make_config({"env": "point_mass"})
     assert config.target_kernel == "auto"
     assert fused_target.resolve(dataclasses.replace(config, target_kernel="xla")) == "xla"
     if not ON_GPU:
         assert fused_target.resolve(config) == "xla"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/nvcc")
+    monkeypatch.setattr(cuda_ffi, "build", lambda source, field: source)
     assert fused_target.resolve(config) == "cuda"
     assert fused_target.resolve(dataclasses.replace(config, kl_regularization=False)) == "xla"
     assert fused_target.resolve(dataclasses.replace(config, num_quantiles=512, mc_samples=50)) == "xla"
     assert fused_target.resolve(dataclasses.replace(config, num_devices=2)) == "xla"
-    monkeypatch.setattr(shutil, "which", lambda name: None)
-    monkeypatch.setenv("KDAC_JAX_CACHE", "/nonexistent-kdac-cache")
+
+    def no_nvcc(source, field):
+        raise ConfigError("needs nvcc")
+
+    monkeypatch.setattr(cuda_ffi, "build", no_nvcc)
     assert fused_target.resolve(config) == "xla"

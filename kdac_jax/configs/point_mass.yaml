@@ -15,3 +15,7 @@ log_every: 1000
 eval_every: 2000
 eval_episodes: 16
 checkpoint_every: 5000
+# 2 of the 16 quantiles clipped throughout: with the defaults (0.1 -> 0.01) K reaches 0 at 4k steps,
+# and 1 of 3 seeds then fell back from 46 to 19 (docs/RESULTS.md, point_mass demo)
+k_start: 0.125
+k_end: 0.125
