@@ -154,6 +154,12 @@ def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     part_of_sweep(run_dir)
     if not (run_dir / "config.yaml").is_file():
         raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
+    for name, want_dir in (("metrics.jsonl", False), ("tb", True), ("summary.json", False)):
+        path = run_dir / name
+        if path.exists() and path.is_dir() != want_dir:
+            raise RunDirError(f"--resume {str(run_dir)!r}: {name} is a {'file' if want_dir else 'folder'}"
+                              f", where the run keeps its {'TensorBoard events folder' if want_dir else 'file'};"
+                              " nothing was changed: move it away (the run writes it again), then resume")
     if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
         _refuse_logs_without_checkpoint(run_dir)
         saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))

@@ -101,6 +101,18 @@ def user_folder(folder: pathlib.Path) -> pathlib.Path:
     return folder
 
 
+def swapped(folder: pathlib.Path, name: str) -> pathlib.Path:
+    """The finished run with its file `name` replaced by a folder, or its folder by a file."""
+    path = folder / "run" / name
+    if path.is_dir():
+        shutil.rmtree(path)
+        write(path, "")
+    else:
+        path.unlink()
+        (path / "inner").mkdir(parents=True)
+    return folder / "run"
+
+
 def without_checkpoints(folder: pathlib.Path, as_file: bool) -> pathlib.Path:
     """The finished run with checkpoints/ deleted, or replaced by a file."""
     shutil.rmtree(folder / "run" / "checkpoints")
@@ -120,6 +132,10 @@ CASES = [
     ("sweep_values_equal_in_float32", ["--sweep", "eta=0.5,0.50000001"],
      "axis eta repeats a value (values equal in float32"),
     ("eta_beyond_float32", ["--eta", "1e300"], "eta=1e+300 is invalid: must be finite in float32"),
+    ("resume_tb_is_a_file", lambda d: ["--resume", str(swapped(d, "tb"))],
+     "tb is a file, where the run keeps its TensorBoard events folder; nothing was changed"),
+    ("resume_log_is_a_folder", lambda d: ["--resume", str(swapped(d, "metrics.jsonl"))],
+     "metrics.jsonl is a folder, where the run keeps its file; nothing was changed"),
     ("resume_checkpoints_replaced_by_a_file",
      lambda d: ["--resume", str(without_checkpoints(d, as_file=True))],
      "but there is no checkpoint to resume from (checkpoints is not a folder); nothing was changed"),
