@@ -15,6 +15,7 @@ import math
 import os
 import pathlib
 import sys
+import warnings
 
 GL_LIBRARIES = {"osmesa": "OSMesa", "egl": "EGL"}
 
@@ -273,6 +274,7 @@ def main(argv=None) -> int:
     from kdac_jax import checkpoint, config as config_lib
 
     absl_logging.set_verbosity(absl_logging.ERROR)  # Orbax's read-only and sharding chatter
+    warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
     if args.video:
         try:
             agents = config_lib.from_dict(config_lib.load_yaml(

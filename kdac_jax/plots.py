@@ -59,6 +59,18 @@ def group_curves(run_dirs, key: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(common, dtype=np.int64), np.concatenate(rows, axis=0)
 
 
+def sparse_note(run_dirs, key: str, reference: str = "eval/episode_return") -> str:
+    """'' when every evaluation logged `key`, else how many did: a Q bias is missing from an
+    evaluation in which no state had an exact discounted return."""
+    if key == reference:
+        return ""
+    records = [r for d in run_dirs for r in run_records(d) if r.get(reference) is not None]
+    have = sum(r.get(key) is not None for r in records)
+    if have == len(records):
+        return ""
+    return f"; at {have} of {len(records)} evaluations, the others unmeasurable"
+
+
 def common_end_note(run_dirs, key: str) -> str:
     """'' when the runs' curves of `key` end together, else where the plot cuts them."""
     ends = [int(steps[-1]) for steps, _ in (seed_curves(d, key) for d in run_dirs) if steps.size]
@@ -122,7 +134,8 @@ def _band_plot(groups: dict, key: str, ylabel: str, title: str, path, zero_line=
             continue
         mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
         ax.plot(steps, mean, marker="o", markersize=3,
-                label=f"{label} (n={values.shape[0]}{common_end_note(run_dirs, key)})")
+                label=f"{label} (n={values.shape[0]}{common_end_note(run_dirs, key)}"
+                      f"{sparse_note(run_dirs, key)})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
     if empty:
         note = f"no {key} for {', '.join(empty)}" + (f": {empty_reason}" if empty_reason else "")

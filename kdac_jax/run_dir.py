@@ -139,6 +139,7 @@ def new_run_dir(config) -> pathlib.Path:
     if missing:
         _created.add(str(run_dir.resolve()))
     claim(run_dir)
+    _drop_stale_settings(run_dir, config)
     try:
         write_atomic(run_dir / "config.yaml", yaml.safe_dump(config_lib.to_dict(config)))
         if (run_dir / "metrics.jsonl").exists():  # at most a partial line of the stopped attempt
@@ -146,6 +147,22 @@ def new_run_dir(config) -> pathlib.Path:
     except OSError as err:
         raise cannot(err) from None
     return run_dir
+
+
+def _drop_stale_settings(run_dir: pathlib.Path, config) -> None:
+    """A run dir started again in place (nothing trained in it) may hold the setting folders of the
+    sweep its stopped attempt had; those not among this config's settings are removed, so evaluate
+    and plots never read a setting that is not part of the run. Only folders of this package's own
+    making (setting.json and run files) are touched."""
+    sweep = run_dir / "sweep"
+    if not sweep.is_dir():
+        return
+    kept = set(setting_dirs(run_dir, config).values())
+    for folder in sweep.iterdir():
+        ours = folder.is_dir() and (folder / SETTING_FILE).is_file() and all(
+            p.name in RUN_FILES | {SETTING_FILE} for p in folder.iterdir())
+        if ours and folder not in kept:
+            shutil.rmtree(folder)
 
 
 def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:

@@ -131,3 +131,13 @@ def test_out_naming_a_file_is_refused_and_equal_setting_names_of_two_sweeps_stay
     plots.main(["--sweep", str(tmp_path / "A"), "--sweep", str(tmp_path / "B"), "--out",
                 str(tmp_path / "p")])
     assert sorted(seen) == ["A/eta=1", "B/eta=1"]
+
+
+def test_a_sparse_q_bias_curve_says_where_the_rest_are(tmp_path):
+    run = fake_run(tmp_path / "a", {0: [1, 2, 3, 4]})
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    for record in lines[1:3]:
+        record["eval/q_bias"] = None  # no state with an exact discounted return at those
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    assert plots.sparse_note([run], "eval/q_bias") == "; at 2 of 4 evaluations, the others unmeasurable"
+    assert plots.sparse_note([run], "eval/episode_return") == ""

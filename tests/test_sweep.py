@@ -143,3 +143,20 @@ def test_an_interrupted_sweep_resumes_to_the_same_logs(tmp_path):
             read_metrics(tmp_path / "whole" / "sweep" / label))
     with pytest.raises(checkpoint.CheckpointError, match=r"sweep \('k_start/k_end=0.25/0.125,0/0' -> 'eta=1,2'\)"):
         runner.resume_config(run_dir, {"sweep": "eta=1,2"})
+
+
+def test_a_restart_in_place_drops_the_stale_settings_of_another_sweep(tmp_path):
+    """A sweep stopped while compiling, started again with other settings: the old setting folders
+    go (nothing was trained in them); a folder of the user's under sweep/ stays."""
+    first = _sweep_config(tmp_path, "s")
+    run_dir = runner.new_run_dir(first)
+    from kdac_jax.run_dir import release, write_setting_dirs
+
+    write_setting_dirs(run_dir, first)
+    (run_dir / "sweep" / "mine").mkdir()
+    (run_dir / "sweep" / "mine" / "notes.txt").write_text("keep")
+    release(run_dir)
+    again = dataclasses.replace(first, sweep="eta=0.5,2")
+    runner.new_run_dir(again)
+    names = sorted(p.name for p in (run_dir / "sweep").iterdir())
+    assert names == ["mine"] and (run_dir / "sweep" / "mine" / "notes.txt").read_text() == "keep"
