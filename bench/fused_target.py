@@ -19,28 +19,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import add_update_shape_arguments, median_seconds, write_results
-from kdac_jax import fused_target, losses
+from kdac_jax import fused_target, learner, losses
+from kdac_jax.config import make_config
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))
 from test_fused_target import awkward_quantiles  # noqa: E402  (the tests' awkward data)
 
 
-def xla_target(q, reward, discount, eta):
-    """The learner's default path: one sort and reduction per state (losses.kl_regularized_target)."""
-    return losses.kl_regularized_target(*jnp.split(q, 2), reward, discount, eta)
-
-
-def fused_path(q, reward, discount, eta):
-    anchor, boltzmann = fused_target.sorted_anchor_and_boltzmann(q, eta)
-    (anchor_s, _), (b_s, b_next) = jnp.split(anchor, 2), jnp.split(boltzmann, 2)
-    return losses.kl_target_from_terms(anchor_s, b_s, b_next, reward, discount)
+def target_path(target_kernel: str):
+    """The learner's own eq.-25 target from the critic's pass ([2B, 1 + n, N] -> [B, N]) for one
+    target kernel (`learner.kl_target_from_pass`)."""
+    config = make_config({"env": "ant", "target_kernel": target_kernel})
+    return learner.kl_target_from_pass(config, losses.sort_quantiles)
 
 
 def check(q, reward, discount, eta) -> dict:
     anchor, boltzmann = jax.jit(fused_target.sorted_anchor_and_boltzmann)(q, eta)
     ref_anchor, ref_boltzmann = jax.jit(losses.sorted_anchor_and_boltzmann)(q, eta)
     scale = jnp.max(jnp.abs(q), axis=(-2, -1))[:, None]
-    target, ref_target = (jax.jit(f)(q, reward, discount, eta) for f in (fused_path, xla_target))
+    target, ref_target = (jax.jit(target_path(k))(q, reward, discount, eta) for k in ("cuda", "xla"))
     half = q.shape[0] // 2
     target_scale = jnp.maximum(scale[:half], scale[half:]) + 1.0
     agents = q.reshape(4, -1, *q.shape[1:])
@@ -73,7 +70,7 @@ def main():
     checks = {f"eta={eta}": check(q, reward, discount, eta) for eta in (0.05, 1.0, 30.0)}
     timing = {}
     normal = jax.random.normal(jax.random.PRNGKey(0), (states, rows, width))
-    for name, path in (("xla", xla_target), ("fused", fused_path)):
+    for name, path in (("xla", target_path("xla")), ("fused", target_path("cuda"))):
         # a scan of targets whose input depends on the last output, so none can be skipped
         loop = jax.jit(lambda x, path=path: jax.lax.scan(
             lambda c, _: (c + 1e-3 * jnp.tile(path(c, reward, discount, 1.0), (2, 1))[:, None], None),

@@ -206,7 +206,7 @@ def _refuse_logs_without_checkpoint(run_dir: pathlib.Path) -> None:
     logged = read_metrics(run_dir)
     ended = (run_dir / "summary.json").exists()
     where = checkpoint.checkpoint_dir(run_dir)
-    if not logged and not ended or where.is_dir() and not ended:
+    if not ended and (not logged or where.is_dir()):  # never trained, or stopped before a checkpoint
         return
     why = ("checkpoints/ is missing" if not where.exists() else
            "checkpoints is not a folder" if not where.is_dir() else
