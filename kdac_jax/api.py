@@ -40,11 +40,14 @@ def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
 
 
 def check_this_process(config: config_lib.KDACConfig) -> None:
-    """What only the running process can tell, before any compile: the devices exist, and the CUDA
-    kernels asked for (sort_kernel=cuda, target_kernel=cuda) can run and are built."""
-    from kdac_jax import cuda_sort, fused_target, sharding
+    """What only the running process can tell, before any compile: the devices exist, the replay
+    buffers fit in their memory, and the CUDA kernels asked for (sort_kernel=cuda,
+    target_kernel=cuda) can run and are built."""
+    from kdac_jax import cuda_sort, fused_target, runner, sharding
 
+    runner.use_compilation_cache(config)  # the checks below may compile (an env's reset)
     num_devices = sharding.resolve_num_devices(config)
+    check_buffer_fits(config, num_devices)
     kernels = {"sort_kernel": (config.sort_kernel, cuda_sort),
                "target_kernel": (fused_target.resolve(config), fused_target)}
     for field, (name, kernel) in kernels.items():
@@ -55,6 +58,57 @@ def check_this_process(config: config_lib.KDACConfig) -> None:
                 f"{field}='cuda' is invalid with {num_devices} devices: the kernel has no "
                 f"partitioning rule; set num_devices=1 or {field}=xla")
         kernel.ensure_available()
+
+
+def free_memory(device) -> tuple[int, str]:
+    """(bytes free on `device`, its name): an accelerator's allocator limit less what is in use, or
+    the host's available memory for a CPU device (which allocates from it)."""
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        return stats["bytes_limit"] - stats.get("bytes_in_use", 0), f"the {device.device_kind}"
+    return host_available_memory(), "this machine's memory"
+
+
+def host_available_memory() -> int:
+    """MemAvailable of /proc/meminfo (free pages of physical memory where there is none)."""
+    try:
+        for line in pathlib.Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def check_buffer_fits(config: config_lib.KDACConfig, num_devices: int) -> None:
+    """Refuses a replay buffer that cannot be allocated: every agent's buffer of `buffer_size`
+    transitions (split over `num_devices`) must fit in a device's free memory, and, where
+    checkpoints hold it, in the host's memory too (a checkpoint copies it there)."""
+    import jax
+
+    from kdac_jax import envs, replay_buffer
+
+    obs_size, action_size = envs.env_sizes(config)
+    total = config.num_members * replay_buffer.buffer_bytes(config.buffer_size, obs_size, action_size)
+    per_device = total // num_devices
+    free, where = free_memory(jax.local_devices()[0])
+    places = [(per_device, free, where + (" (per device)" if num_devices > 1 else ""), "")]
+    if config.checkpoint_buffer and jax.local_devices()[0].platform != "cpu":
+        places.append((total, host_available_memory(), "the host (where each checkpoint copies it)",
+                       ", or set checkpoint_buffer=false"))
+    size = lambda n: f"{n / 2**30:,.1f} GiB" if n >= 2**30 else f"{n / 2**20:,.1f} MiB"
+    many = config.num_members > 1
+    for need, have, name, other_fix in places:
+        if need > have:
+            raise config_lib.ConfigError(
+                f"buffer_size={config.buffer_size:,} is too large here: the replay "
+                f"{f'buffers of {config.num_members} agents' if many else 'buffer'} ({obs_size} + "
+                f"{obs_size} observation floats, {action_size} action floats and 2 more a transition) "
+                f"need{'' if many else 's'} {size(need)}, but {name} has {size(have)} free; at most "
+                f"about {int(config.buffer_size * have / need):,} transitions"
+                f"{' per agent' if many else ''} fit (lower buffer_size or num_seeds{other_fix})")
 
 
 def train(config=None, run_dir=None, resume: bool = False, progress: bool = True,

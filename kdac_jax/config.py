@@ -296,11 +296,14 @@ class KDACConfig:
         return fraction if fraction < 1 else None
 
     def chunk_lengths(self, env_steps: int) -> list[int]:
-        """Vectorised steps of each chunk still to run from `env_steps` on: whole chunks, then one
-        shorter chunk where the run's end is not a whole number of chunks past the warmup."""
+        """Vectorised steps of each chunk still to run from `env_steps` on: first the rest of a
+        chunk that a stop cut short (records stay at whole chunks past the warmup), then whole
+        chunks, then one shorter chunk where the run's end is not a whole number of chunks."""
         left = max(0, (self.end_env_steps - env_steps) // self.num_envs)
-        whole, tail = divmod(left, self.chunk_env_steps)
-        return [self.chunk_env_steps] * whole + ([tail] if tail else [])
+        done = max(0, env_steps // self.num_envs - self.warmup_env_steps)
+        rest = min(left, -done % self.chunk_env_steps)
+        whole, tail = divmod(left - rest, self.chunk_env_steps)
+        return [rest] * bool(rest) + [self.chunk_env_steps] * whole + [tail] * bool(tail)
 
     def validate(self) -> "KDACConfig":
         """Raises ConfigError naming the first bad field and its allowed range; returns self."""

@@ -188,6 +188,9 @@ class VectorEnv:
         """
         current = state.brax_state
         nxt = jax.vmap(self.env.step)(current, action)
+        # some envs compute fields from Python floats (walker2d's done): strong types, as reset
+        # gives them, so that a carry keeps one type from its first step on (no second trace)
+        nxt = jax.tree.map(lambda x: x.astype(x.dtype), nxt)
         episode_step = state.episode_step + 1
         terminated = nxt.done > 0.5
         done = terminated | (episode_step >= self.episode_length)

@@ -276,12 +276,19 @@ def main(argv=None) -> int:
     absl_logging.set_verbosity(absl_logging.ERROR)  # Orbax's read-only and sharding chatter
     warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
     if args.video:
+        from kdac_jax.run_dir import setting_of
+
         try:
-            agents = config_lib.from_dict(config_lib.load_yaml(
-                pathlib.Path(args.run_dir) / "config.yaml")).num_seeds
+            saved = config_lib.from_dict(config_lib.load_yaml(pathlib.Path(args.run_dir) / "config.yaml"))
         except config_lib.ConfigError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
+        if saved.is_sweep and setting_of(args.run_dir) is None:
+            labels = [config_lib.setting_label(s) for s in saved.sweep_settings()]
+            parser.error(f"--video films one agent, but {args.run_dir!r} is a sweep of "
+                         f"{len(labels)} settings: pass one setting's folder, e.g. "
+                         f"{str(pathlib.Path(args.run_dir) / 'sweep' / labels[0])!r}")
+        agents = saved.num_seeds
         if not 0 <= args.seed_index < agents:
             parser.error(f"--seed_index {args.seed_index} is invalid: this run has {agents} "
                          f"seed(s), 0 to {agents - 1}")

@@ -4,6 +4,9 @@ import json
 import math
 import os
 import pathlib
+import socket
+import struct
+import time
 
 import numpy as np
 
@@ -13,38 +16,65 @@ def _plain(value):
     return value if math.isfinite(value) else None
 
 
+class EventFile:
+    """A TensorBoard event file that holds no open file and no thread between writes: each write
+    appends its framed records (TFRecord: length, masked CRC-32C, data, masked CRC-32C) and closes
+    the file, so a sweep of any number of settings keeps no descriptor per setting open."""
+
+    def __init__(self, folder):
+        folder = pathlib.Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.path = folder / (f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}."
+                              f"{os.getpid()}.{time.monotonic_ns()}")
+        from tensorboardX.proto import event_pb2
+
+        self._event = event_pb2.Event
+        self._append([self._event(wall_time=time.time(), file_version="brain.Event:2")])
+
+    def add_scalars(self, step: int, scalars: dict) -> None:
+        from tensorboardX.summary import scalar
+
+        now = time.time()
+        self._append([self._event(wall_time=now, step=step, summary=scalar(tag, value))
+                      for tag, value in scalars.items()])
+
+    def _append(self, events) -> None:
+        from tensorboardX.record_writer import masked_crc32c
+
+        frames = []
+        for event in events:
+            data = event.SerializeToString()
+            header = struct.pack("Q", len(data))
+            frames += [header, struct.pack("I", masked_crc32c(header)), data,
+                       struct.pack("I", masked_crc32c(data))]
+        with open(self.path, "ab") as file:
+            file.write(b"".join(frames))
+            file.flush()
+            os.fsync(file.fileno())
+
+
 class MetricsLog:
     """Appends namespaced scalars (`training/...`, `eval/...`) keyed by `env_steps`.
 
     Each record is one line written and flushed whole, so a crash can leave at most a partial last
-    line, which `read_metrics` skips.
+    line, which `read_metrics` skips. No file stays open between records (see `EventFile`).
     """
 
     def __init__(self, run_dir, tensorboard: bool = True):
         self.path = pathlib.Path(run_dir) / "metrics.jsonl"
-        self._file = open(self.path, "a", buffering=1)
-        self._tb = None
-        if tensorboard:
-            from tensorboardX import SummaryWriter
-
-            self._tb = SummaryWriter(str(pathlib.Path(run_dir) / "tb"))
+        self.path.touch()
+        self._tb = EventFile(pathlib.Path(run_dir) / "tb") if tensorboard else None
 
     def write(self, env_steps: int, metrics: dict) -> dict:
         record = {"env_steps": int(env_steps), **{k: _plain(v) for k, v in metrics.items()}}
-        self._file.write(json.dumps(record) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        with open(self.path, "a") as file:
+            file.write(json.dumps(record) + "\n")
+            file.flush()
+            os.fsync(file.fileno())
         if self._tb is not None:
-            for key, value in record.items():
-                if key != "env_steps" and value is not None:
-                    self._tb.add_scalar(key, value, int(env_steps))
-            self._tb.flush()
+            self._tb.add_scalars(int(env_steps), {k: v for k, v in record.items()
+                                                  if k != "env_steps" and v is not None})
         return record
-
-    def close(self):
-        self._file.close()
-        if self._tb is not None:
-            self._tb.close()
 
 
 class WandbLog:

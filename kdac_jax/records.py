@@ -69,7 +69,3 @@ class SettingLogs:
             out[label] = summarize(path, part, env_steps, finished, ended)
             write_summary(path, out[label])
         return out
-
-    def close(self):
-        for log in self.logs.values():
-            log.close()

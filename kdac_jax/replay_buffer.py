@@ -41,6 +41,12 @@ def init_buffer(capacity: int, obs_size: int, action_size: int) -> ReplayBuffer:
     return ReplayBuffer(data=data, insert_index=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
 
+def buffer_bytes(capacity: int, obs_size: int, action_size: int) -> int:
+    """Bytes of the arrays `init_buffer(capacity, obs_size, action_size)` allocates (float32 obs,
+    action, reward, next_obs, terminated)."""
+    return 4 * capacity * (2 * obs_size + action_size + 2)
+
+
 def insert(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
     """Writes a batch of transitions (leading axis = count <= capacity) at the wrapping index."""
     count = batch.reward.shape[0]

@@ -19,7 +19,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from kdac_jax import checkpoint, fused_target
+from kdac_jax import checkpoint, fused_target, pacing
 from kdac_jax import config as config_lib
 from kdac_jax.envs import LOCAL_ENVS, make_vector_env
 from kdac_jax.evaluation import make_action_baseline
@@ -105,6 +105,8 @@ class _Ready:
     chunks: dict
     evaluate: object
     lengths: list[int]
+    piece: int
+    seconds_per_step: float | None
     earlier: list[dict]
     resumed: bool
     compile_s: float
@@ -145,9 +147,15 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
                 os.replace(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
                 _say(f"warning: {reason}; moved it to {moved}, resuming from checkpoint {step}")
             earlier = _keep_resumed_log(run_dir, int(np.max(carry.env_steps)))
-        lengths = config.chunk_lengths(int(np.max(carry.env_steps)) if resume else
-                                       config.warmup_env_steps * config.num_envs)
-        compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in sorted(set(lengths))}
+        from_steps = int(np.max(carry.env_steps)) if resume else config.warmup_env_steps * config.num_envs
+        lengths = config.chunk_lengths(from_steps)
+        seconds = pacing.seconds_per_env_step(config, trainer.venv.obs_size, trainer.venv.action_size,
+                                              jax.devices()[0].platform)
+        piece = pacing.piece_length(config.chunk_env_steps, seconds)
+        if piece < config.chunk_env_steps:
+            _say(_slow_device_line(config, seconds, piece, sum(lengths)))
+        programs = sorted({n for length in lengths for n in pacing.pieces(length, piece)})
+        compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in programs}
         evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, eval_key(config, 0))
         warmed = None if resume else pool.submit(trainer.warmup, carry)
         pending = [f for f in (*compiling.values(), evaluate_compiled, warmed) if f is not None]
@@ -158,7 +166,33 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     compile_s = time.time() - start  # warmup (or restore) included
     _say(f"compiled in {compile_s:.1f} s")
     return _Ready(carry=carry, chunks=chunks, evaluate=evaluate_compiled.result(), lengths=lengths,
-                  earlier=earlier, resumed=resume, compile_s=compile_s)
+                  piece=piece, seconds_per_step=seconds, earlier=earlier, resumed=resume,
+                  compile_s=compile_s)
+
+
+def _slow_device_line(config, seconds: float, piece: int, steps_left: int) -> str:
+    """What a slow device will take, said before compiling: the estimate, and the pieces."""
+    device = jax.devices()[0]
+    return (f"this {device.platform.upper()} ({os.cpu_count()} cores) is slow for these sizes: about "
+            f"{seconds:.1f} s per vectorised step of {config.num_envs} envs x "
+            f"{config.updates_per_env_step} updates{_agents_text(config)} (estimated from the update's "
+            f"arithmetic), so the {steps_left * config.num_envs:,} env steps to go take about "
+            f"{pacing.duration_text(seconds * steps_left)} and one log record of "
+            f"{config.chunk_env_steps * config.num_envs:,} steps about "
+            f"{pacing.duration_text(seconds * config.chunk_env_steps)}; it trains in pieces of {piece} "
+            f"vectorised step{'s' * (piece > 1)} (about {pacing.duration_text(seconds * piece)}), "
+            "so a stop waits at most one piece; the measured rate follows the first piece")
+
+
+def _agents_text(config) -> str:
+    return f", {config.num_members} agents" if config.num_members > 1 else ""
+
+
+def _measured_line(config, ready: _Ready, seconds: float, steps_left: int) -> str:
+    """The first piece's measured rate against the estimate, and what it makes of the run."""
+    return (f"measured: {seconds:.1f} s per vectorised step here (estimated "
+            f"{ready.seconds_per_step:.1f} s); the {steps_left * config.num_envs:,} env steps to go "
+            f"take about {pacing.duration_text(seconds * steps_left)}")
 
 
 class _Sinks:
@@ -210,22 +244,26 @@ class _Sinks:
 
     def close(self):
         self.bar.close()
-        self.log.close()
-        if self.settings is not None:
-            self.settings.close()
         if self.wandb is not None:
             self.wandb.close()
 
 
-def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
+def use_compilation_cache(config) -> None:
+    """Points JAX's persistent compilation cache at `config.compilation_cache_dir`: before the
+    process's first compile, or JAX leaves the cache off for the rest of the process."""
     if config.compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
+
+
+def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
+    use_compilation_cache(config)
     start = time.time()
     _warn_about(config)
     if config.env in LOCAL_ENVS and not resume:
         _say(_random_baseline_line(config))
     ready = _prepare(config, run_dir, resume, start)
     stop.training = True
+    stop.unit = "piece" if ready.piece < config.chunk_env_steps else "chunk"
     checkpointer = checkpoint.Checkpointer(run_dir, config)
     sinks = _Sinks(config, run_dir, ready, progress, on_record)
     carry, earlier, end_steps = ready.carry, ready.earlier, config.end_env_steps
@@ -235,14 +273,24 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     # wall_s and compile_s of a record count the whole run: earlier segments (before a resume) too
     wall_offset = (earlier[-1].get("wall_s") or 0.0) if earlier else 0.0
     compile_offset = (earlier[-1].get("training/compile_s") or 0.0) if earlier else 0.0
-    records = list(earlier)
+    records, measured = list(earlier), None
     try:
         for length in ready.lengths:
             if (max_chunks is not None and len(records) - len(earlier) >= max_chunks) or stop.signum:
                 break
-            t = time.time()
-            carry, metrics = ready.chunks[length](carry)
-            metrics = jax.device_get(metrics)
+            t, parts = time.time(), []
+            for n in pacing.pieces(length, ready.piece):  # a stop waits for one piece, not the chunk
+                piece_start = time.time()
+                carry, part = ready.chunks[n](carry)
+                parts.append((n, jax.device_get(part)))
+                if measured is None and ready.piece < config.chunk_env_steps:
+                    measured = (time.time() - piece_start) / n
+                    steps_left = (end_steps - int(np.max(part["env_steps"]))) // config.num_envs
+                    _say(_measured_line(config, ready, measured, steps_left))
+                if stop.signum:
+                    break
+            length = sum(n for n, _ in parts)
+            metrics = pacing.merge_pieces(parts)
             elapsed = time.time() - t
             before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
             _check_finite(metrics, env_steps, saved_at)
@@ -354,6 +402,7 @@ class _StopRequests:
 
     def __init__(self, exit_at_once: bool):
         self.signum, self.training, self.saved, self._previous = None, False, False, {}
+        self.unit = "chunk"  # what a first signal waits for: a chunk, or a piece of one (pacing)
         self.exit_at_once = exit_at_once
         if threading.current_thread() is threading.main_thread():
             self._previous = {s: signal.signal(s, self._first) for s in self.SIGNALS}
@@ -364,8 +413,9 @@ class _StopRequests:
         self.signum = signum
         for s in self.SIGNALS:
             signal.signal(s, self._second)
-        _say("stopping after the current chunk, then saving a checkpoint "
-             "(Ctrl-C again stops at once and keeps the last saved one)")
+        _say(f"stopping after the current {self.unit}, then saving a checkpoint (Ctrl-C again stops at "
+             + ("once and keeps the last saved one)" if self.saved else
+                "once, and no checkpoint is saved yet: what this process trained is lost)"))
 
     def _second(self, signum, frame):
         self._exit(signum, "stopped at once: the last saved checkpoint is kept" if self.saved

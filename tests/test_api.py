@@ -61,3 +61,38 @@ def test_a_hand_built_config_is_validated_at_entry(tmp_path, fields, message):
     with pytest.raises(ConfigError, match=message):
         kdac_jax.train(config, run_dir=tmp_path / "bad")
     assert not (tmp_path / "bad").exists()
+
+
+class _Device:
+    """A stand-in accelerator with `limit` bytes free to its allocator."""
+
+    platform, device_kind = "gpu", "Test GPU"
+
+    def __init__(self, limit):
+        self.limit = limit
+
+    def memory_stats(self):
+        return {"bytes_limit": self.limit, "bytes_in_use": self.limit // 4}
+
+
+def test_a_replay_buffer_too_large_for_the_device_or_the_host_is_refused(monkeypatch):
+    import dataclasses
+
+    import jax
+
+    from kdac_jax import api, replay_buffer
+
+    config = KDACConfig(**{**TINY, "num_seeds": 3, "buffer_size": 10_000}).validate()
+    one = replay_buffer.buffer_bytes(10_000, 2, 2)  # point_mass: 2 observation, 2 action floats
+    monkeypatch.setattr(jax, "local_devices", lambda: [_Device(limit=4 * one)])  # 3 of 4 free
+    monkeypatch.setattr(api, "host_available_memory", lambda: 100 * one)
+    api.check_buffer_fits(config, 1)  # 3 buffers in 3 buffers' room: fits
+    api.check_buffer_fits(dataclasses.replace(config, num_seeds=6).validate(), 2)  # 6 over 2 devices
+    with pytest.raises(ConfigError, match=r"buffer_size=10,000 is too large here: the replay "
+                       r"buffers of 4 agents .* need .* but the Test GPU has .* at most about "
+                       r"7,500 transitions per agent fit \(lower buffer_size or num_seeds\)"):
+        api.check_buffer_fits(dataclasses.replace(config, num_seeds=4).validate(), 1)
+    monkeypatch.setattr(api, "host_available_memory", lambda: 2 * one)  # the checkpoint's copy
+    with pytest.raises(ConfigError, match=r"but the host \(where each checkpoint copies it\) has .* or set checkpoint_buffer=false\)"):
+        api.check_buffer_fits(config, 1)
+    api.check_buffer_fits(dataclasses.replace(config, checkpoint_buffer=False).validate(), 1)

@@ -7,7 +7,7 @@ import pathlib
 PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
 ORDER = ["config", "cuda_ffi", "cuda_sort", "fused_target", "losses", "networks", "replay_buffer", "host_envs", "envs", "learner",
          "evaluation", "sharding", "agent", "host_trainer", "mjx_trainer", "trainer", "checkpoint",
-         "metrics_log", "run_dir", "records", "runner", "api", "evaluate", "cli", "plots", "__init__"]
+         "metrics_log", "run_dir", "records", "pacing", "runner", "api", "evaluate", "cli", "plots", "__init__"]
 
 
 def imported_modules(path: pathlib.Path) -> set[str]:

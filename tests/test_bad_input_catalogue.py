@@ -174,6 +174,8 @@ CASES = [
     ("batch_over_warmup", ["--batch_size", "512"], "warmup_steps=200 is invalid: must be >= batch_size=512"),
     ("fractional_updates", ["--update_ratio", "0.3"], "update_ratio=0.3 is invalid"),
     ("discount_above_one", ["--discount", "1.5"], "discount=1.5 is invalid"),
+    ("replay_buffer_cannot_fit", ["--num_seeds", "16", "--buffer_size", "2000000000"],
+     "buffer_size=2,000,000,000 is too large here: the replay buffers of 16 agents"),
     ("too_many_devices", ["--num_devices", "64"], "num_devices=64 is invalid: only 1 local device"),
     ("unknown_sort_kernel", ["--sort_kernel", "triton"], "sort_kernel='triton' is invalid: must be one of xla, cuda"),
     ("cuda_sort_without_gpu", ["--sort_kernel", "cuda"], "sort_kernel='cuda' is invalid here: it runs on a CUDA GPU"),

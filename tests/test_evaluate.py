@@ -84,3 +84,21 @@ def test_an_unmeasurable_q_bias_is_explained_and_written_as_null(tmp_path):
     assert "Q bias n/a (no state had an exact discounted return" in evaluate.report(scores)
     text = json.dumps(evaluate.strict_json(scores), allow_nan=False)
     assert json.loads(text)["agents"][0]["eval/q_bias"] is None and "NaN" not in text
+
+
+def test_video_of_a_sweep_root_is_refused_before_scoring_naming_a_setting_folder(tmp_path):
+    import yaml
+
+    from kdac_jax import config as config_lib
+
+    root = tmp_path / "sweep_run"
+    root.mkdir()
+    config = tiny_config(sweep="k_start/k_end=0.25/0.125,0/0", num_seeds=2)
+    (root / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(config)))
+    before = sorted(p.name for p in root.iterdir())
+    proc = _cli(root, "--video", tmp_path / "v.gif")
+    assert proc.returncode == 2, proc.stderr
+    assert "--video films one agent, but" in proc.stderr and "is a sweep of 2 settings" in proc.stderr
+    assert f"{root / 'sweep' / 'k_start=0.25_k_end=0.125'}" in proc.stderr
+    assert "setting=None" not in proc.stderr and "Traceback" not in proc.stderr
+    assert sorted(p.name for p in root.iterdir()) == before and not (tmp_path / "v.gif").exists()

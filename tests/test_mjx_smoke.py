@@ -1,7 +1,10 @@
 """One short real-MJX run per paper environment: few envs, few steps, tiny nets; shapes and finite metrics.
 
-Each compile of the MJX step costs 10-20 s of CPU, so the evaluation rollout (the same code for every
-env, nothing env-specific beyond the step already compiled into the chunk) is compiled for ant only.
+Each compile of the MJX step costs 10-40 s of CPU, so each program holding one is compiled for
+the envs where it adds something: the training chunk for every env, which must then train from the
+freshly reset carry without a second trace (the stepped state keeps reset's types); the
+uniform-random warmup and the evaluation rollout (the same code for every env, nothing
+env-specific beyond the step) for ant only.
 """
 
 import jax
@@ -26,12 +29,15 @@ def test_mjx_env_trains_and_checkpoints(env, tmp_path):
     trainer = make_train(config, traces)
     obs_size, action_size = SIZES[env]
     assert (trainer.venv.obs_size, trainer.venv.action_size) == (obs_size, action_size)
-    carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
+    carry = trainer.init(jax.random.PRNGKey(0))
+    warmup = 40 if env == "ant" else 0
+    if warmup:
+        carry = trainer.warmup(carry)
     assert carry.buffer.data.obs.shape == (100, obs_size)
     assert carry.buffer.data.action.shape == (100, action_size)
     for _ in range(3):
         carry, metrics = trainer.train_chunk(carry)
-    assert int(metrics["env_steps"]) == 40 + 3 * 20
+    assert int(metrics["env_steps"]) == warmup + 3 * 20 == int(carry.buffer.size)
     for key in ("training/critic_loss", "training/actor_loss", "training/q_clip"):
         assert np.isfinite(float(metrics[key])), key
     assert traces["train_chunk"] == 1

@@ -52,3 +52,9 @@ def test_insert_rejects_batch_larger_than_capacity():
 
     with pytest.raises(ValueError, match="capacity 4"):
         replay_buffer.insert(replay_buffer.init_buffer(4, 3, 2), batch(0, 5))
+
+
+def test_buffer_bytes_is_what_init_buffer_allocates():
+    buf = replay_buffer.init_buffer(37, 5, 3)
+    allocated = sum(leaf.nbytes for leaf in jax.tree.leaves(buf.data))
+    assert replay_buffer.buffer_bytes(37, 5, 3) == allocated

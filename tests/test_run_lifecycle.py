@@ -68,6 +68,8 @@ def test_chunk_lengths_end_the_run_exactly():
     lengths = config.chunk_lengths(config.warmup_env_steps * config.num_envs)
     assert lengths == [50] * 4 + [33] and 200 + 4 * sum(lengths) == 1132
     assert config.chunk_lengths(1000) == [33] and config.chunk_lengths(1132) == []
+    # a stop between pieces of a chunk: the rest of that chunk first, so records stay at 200 + 200 k
+    assert config.chunk_lengths(604) == [49, 50, 33] and config.chunk_lengths(972) == [7, 33]
 
 
 def test_total_steps_is_honoured_in_logs_and_summary(finished):
@@ -104,7 +106,8 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] == 1500 and checkpoint.latest_step(run_dir) == 1500
     records = read_metrics(run_dir)
-    assert [r["env_steps"] for r in records][-3:] == [1132, 1332, 1500]
+    # the extension first completes the chunk the old end cut short: records on the run's grid
+    assert [r["env_steps"] for r in records][-4:] == [1132, 1200, 1400, 1500]
     # times add up over both segments
     assert summary["wall_s"] > first["wall_s"] and summary["compile_s"] > first["compile_s"]
     assert all(b["wall_s"] > a["wall_s"] for a, b in zip(records, records[1:]))
@@ -329,3 +332,18 @@ def test_every_form_of_out_of_memory_is_a_clear_error(tmp_path, monkeypatch, cap
     err = capsys.readouterr().err
     assert err.count("error: out of memory for this run (num_envs=4") == 1 and "Traceback" not in err
     assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("saved, says", [
+    (False, "once, and no checkpoint is saved yet: what this process trained is lost)"),
+    (True, "once and keeps the last saved one)")])
+def test_the_first_stop_says_what_a_second_one_keeps(capsys, saved, says):
+    stop = runner._StopRequests(exit_at_once=False)
+    try:
+        stop.training, stop.saved = True, saved
+        stop._first(signal.SIGTERM, None)
+        assert stop.signum == signal.SIGTERM
+        assert f"stopping after the current chunk, then saving a checkpoint (Ctrl-C again stops at {says}" \
+            in capsys.readouterr().err
+    finally:
+        stop.restore()

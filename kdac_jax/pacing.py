@@ -1,0 +1,110 @@
+"""How long a run takes on this device, and chunks cut to a time: a run logs one record per
+`log_every` env steps, but on a slow device (a paper-sized run on a CPU: about 16 s per vectorised
+step of 64 envs) one such chunk lasts many minutes, and a stop would wait for it. The runner then
+trains each record's chunk in pieces of a whole number of vectorised steps, short enough that a
+stop is honoured within about `STOP_WITHIN_S` seconds, and merges the pieces' metrics into the
+record the whole chunk would have logged (`merge_pieces`).
+
+The piece length is fixed before compiling (one program per length, compiled once), from an
+estimate of the update's arithmetic against this device's measured rate (`CPU_FLOPS_PER_CORE`);
+the runner reports the measured rate after the first piece.
+"""
+
+import math
+import os
+
+import numpy as np
+
+STOP_WITHIN_S = 30.0
+"""A stop (SIGINT, SIGTERM, SIGHUP) waits at most about this long for the piece in flight."""
+
+CPU_FLOPS_PER_CORE = 14e9
+"""Float32 FLOP/s one CPU core sustains in the update's matrix products: a paper-sized update
+(batch 256, N 200, n 50, two 256-wide layers, ant's 27 + 8 inputs; 7.3 GFLOP by `update_flops`)
+ran at 3.8 updates/s on 2 cores (docs/BENCHMARKS.md, the CPU update-only measurement)."""
+
+
+def _mlp_flops(rows: int, sizes) -> int:
+    """Multiply-adds x 2 of a dense network's forward pass over `rows` rows."""
+    return 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def update_flops(config, obs_size: int, action_size: int) -> float:
+    """Floating-point operations of one gradient step, counting the matrix products (the rest is
+    a small fraction at any size that is slow): the target critic over the 2B(1 + n) rows of the
+    KL target (B(1 + 0) rows without it), the target actor at s and s', the online critic's
+    forward and backward on the batch with the quantile loss's N x N pairs, and the actor's update
+    through the critic (forward and backward of both); a backward pass costs twice its forward."""
+    batch, samples = config.batch_size, config.mc_samples if config.kl_regularization else 0
+    critic = (obs_size + action_size, *config.critic_hidden, config.num_quantiles)
+    actor = (obs_size, *config.actor_hidden, action_size)
+    target_rows = 2 * batch * (1 + samples) if config.kl_regularization else batch
+    pairwise = 20 * batch * config.num_quantiles**2  # eq. 28's N x N Huber terms, forward + backward
+    return (_mlp_flops(target_rows, critic) + _mlp_flops(2 * batch, actor) + pairwise
+            + 3 * _mlp_flops(batch, critic) + 3 * (_mlp_flops(batch, actor) + _mlp_flops(batch, critic)))
+
+
+def seconds_per_env_step(config, obs_size: int, action_size: int, platform: str) -> float | None:
+    """Estimated seconds of one vectorised step (its `updates_per_env_step` gradient steps, every
+    agent of the program) on a CPU; None on an accelerator, where a chunk lasts seconds."""
+    if platform != "cpu":
+        return None
+    flops = config.num_members * config.updates_per_env_step * update_flops(config, obs_size, action_size)
+    return flops / (CPU_FLOPS_PER_CORE * (os.cpu_count() or 1))
+
+
+def piece_length(chunk_env_steps: int, seconds_per_step: float | None) -> int:
+    """The longest piece, a divisor of the chunk in vectorised steps, estimated to last at most
+    `STOP_WITHIN_S` (one step where even that is longer); the whole chunk without an estimate."""
+    if seconds_per_step is None or chunk_env_steps * seconds_per_step <= STOP_WITHIN_S:
+        return chunk_env_steps
+    fitting = [d for d in range(1, chunk_env_steps + 1)
+               if chunk_env_steps % d == 0 and d * seconds_per_step <= STOP_WITHIN_S]
+    return max(fitting, default=1)
+
+
+def pieces(length: int, piece: int) -> list[int]:
+    """A chunk of `length` vectorised steps as pieces of `piece` steps and one shorter rest."""
+    whole, rest = divmod(length, piece)
+    return [piece] * whole + ([rest] if rest else [])
+
+
+def merge_pieces(parts: list[tuple[int, dict]]) -> dict:
+    """The metrics of one chunk from those of its consecutive pieces, given as (vectorised steps,
+    metrics as `agent.chunk_metrics` returns them, on the host): means weighted by length, the
+    last K and env step, episodes summed with their returns, finiteness of every piece.
+    Arrays keep their leading agent axis where the program has several agents."""
+    if len(parts) == 1:
+        return parts[0][1]
+    lengths = np.array([n for n, _ in parts], np.float64)
+    first = parts[0][1]
+    stack = lambda key: np.stack([np.asarray(m[key], np.float64) for _, m in parts])
+    weights = (lengths / lengths.sum()).reshape(-1, *([1] * np.ndim(first["env_steps"])))
+    merged = {}
+    for key in first:
+        values = stack(key)
+        if key in ("env_steps", "training/num_clipped"):
+            merged[key] = parts[-1][1][key]
+        elif key.startswith("training/finite_"):
+            merged[key] = np.all(values.astype(bool), axis=0)
+        elif key == "training/episodes":
+            merged[key] = values.sum(axis=0)
+        elif key == "training/episode_return":
+            episodes = stack("training/episodes")
+            total = np.sum(np.where(episodes > 0, values * episodes, 0.0), axis=0)
+            count = episodes.sum(axis=0)
+            merged[key] = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+        else:
+            merged[key] = np.sum(values * weights, axis=0)
+    return merged
+
+
+def duration_text(seconds: float) -> str:
+    """'45 s', '12 min', '3.4 h' or '2.1 days'."""
+    if not math.isfinite(seconds):
+        return "-"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h" if seconds < 172800 else f"{seconds / 86400:.1f} days"

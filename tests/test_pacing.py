@@ -1,0 +1,151 @@
+"""Chunks cut to a time on a slow device: the estimate of an update's arithmetic, the pieces, a
+run trained in pieces logging what the whole chunks log, and a stop honoured between pieces with
+an exact resume."""
+
+import dataclasses
+import os
+import signal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kdac_jax import checkpoint, learner as learner_lib, pacing, runner
+from kdac_jax.config import make_config
+from kdac_jax.metrics_log import read_metrics
+from kdac_jax.replay_buffer import Transition
+from kdac_jax.trainer import initial_key
+
+from conftest import tiny_config
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # the paper's sizes
+    {"batch_size": 64, "num_quantiles": 25, "mc_samples": 10, "critic_hidden": (64, 64),
+     "actor_hidden": (64, 64)},
+    {"kl_regularization": False},
+], ids=["paper", "reduced", "no_kl"])
+def test_update_flops_is_close_to_the_compilers_count(overrides):
+    config = make_config({"env": "ant", **overrides})
+    obs_size, action_size, batch = 27, 8, config.batch_size
+    learner = learner_lib.make_learner(config, obs_size, action_size)
+    state = learner.init(initial_key(config))
+    zeros = lambda *shape: jnp.zeros(shape)
+    sample = Transition(obs=zeros(batch, obs_size), action=zeros(batch, action_size),
+                        reward=zeros(batch), next_obs=zeros(batch, obs_size), terminated=zeros(batch))
+    lowered = jax.jit(lambda s, b, k: learner.update(s, b, k, 3)).lower(state, sample, jax.random.PRNGKey(1))
+    analysis = lowered.cost_analysis()
+    counted = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
+    assert 0.8 < pacing.update_flops(config, obs_size, action_size) / counted < 1.25
+
+
+def test_a_paper_sized_cpu_run_is_estimated_slow_and_cut_into_pieces(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    config = make_config({"env": "ant", "num_envs": 64})
+    seconds = pacing.seconds_per_env_step(config, 27, 8, "cpu")
+    assert 12 < seconds < 22  # 64 updates at the 3.8 updates/s measured on 2 cores: 16.8 s
+    assert pacing.seconds_per_env_step(config, 27, 8, "gpu") is None
+    assert config.chunk_env_steps == 156 and pacing.piece_length(156, seconds) == 1
+    assert pacing.piece_length(156, 2.0) == 13  # the longest divisor of 156 within 30 s
+    assert pacing.piece_length(156, 0.1) == 156 and pacing.piece_length(156, None) == 156
+    assert pacing.piece_length(7, 40.0) == 1  # one step, even where that is longer
+    assert pacing.pieces(50, 10) == [10] * 5 and pacing.pieces(33, 10) == [10, 10, 10, 3]
+
+
+def test_merge_pieces_weights_means_and_pools_episodes():
+    parts = [(1, {"training/critic_loss": np.float32(1.0), "training/episodes": 0.0,
+                  "training/episode_return": np.nan, "training/num_clipped": 3.0,
+                  "training/finite_critic": True, "env_steps": 10}),
+             (3, {"training/critic_loss": np.float32(5.0), "training/episodes": 2.0,
+                  "training/episode_return": 7.0, "training/num_clipped": 2.0,
+                  "training/finite_critic": False, "env_steps": 40})]
+    merged = pacing.merge_pieces(parts)
+    assert merged["training/critic_loss"] == pytest.approx(4.0) and merged["env_steps"] == 40
+    assert merged["training/episodes"] == 2 and merged["training/episode_return"] == pytest.approx(7.0)
+    assert merged["training/num_clipped"] == 2.0 and not merged["training/finite_critic"]
+
+
+PIECED = 3.0  # estimated seconds per vectorised step: pieces of 10 of the tiny config's 50
+
+
+def _run(tmp_path, name, seconds=None, stop_at_call=None, resume=False):
+    """A tiny run; `seconds` forces the estimate (pieces), `stop_at_call` sends SIGTERM during that
+    call of a chunk program (counted over the run's programs)."""
+    config = tiny_config(num_seeds=2, total_steps=1400, checkpoint_every=400,
+                         output_dir=str(tmp_path), run_name=name)
+    if seconds is not None:
+        pacing_estimate = lambda *args: seconds
+        runner.pacing.seconds_per_env_step, saved = pacing_estimate, runner.pacing.seconds_per_env_step
+    calls = []
+    make_train = runner.make_train
+
+    def counting(config):
+        trainer = make_train(config)
+
+        def compile_chunk(*args):
+            program = trainer.compile_chunk(*args)
+
+            def run(carry):
+                calls.append(1)
+                if len(calls) == stop_at_call:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                return program(carry)
+            return run
+        return dataclasses.replace(trainer, compile_chunk=compile_chunk)
+
+    runner.make_train = counting
+    try:
+        run_dir = tmp_path / name if resume else runner.new_run_dir(config)
+        if resume:
+            config = runner.resume_config(run_dir, {})
+        summary = runner.train(config, run_dir, resume=resume, progress=False)
+        return run_dir, summary, len(calls)
+    finally:
+        runner.make_train = make_train
+        if seconds is not None:
+            runner.pacing.seconds_per_env_step = saved
+
+
+TRAINING = ("training/critic_loss", "training/actor_loss", "training/episode_return",
+            "training/episodes", "training/num_clipped")
+
+
+def test_a_run_in_pieces_logs_what_whole_chunks_log(tmp_path, capsys):
+    whole_dir, _, whole_calls = _run(tmp_path, "whole")
+    pieced_dir, _, pieced_calls = _run(tmp_path, "pieced", seconds=PIECED)
+    err = capsys.readouterr().err
+    assert "is slow for these sizes: about 3.0 s per vectorised step of 4 envs x 2 updates, 2 agents" in err
+    assert "trains in pieces of 10 vectorised steps" in err and "measured: " in err
+    assert whole_calls == 6 and pieced_calls == 5 * whole_calls  # 5 pieces of 10 a chunk of 50
+    whole, pieced = read_metrics(whole_dir), read_metrics(pieced_dir)
+    assert [r["env_steps"] for r in whole] == [r["env_steps"] for r in pieced]
+    for a, b in zip(whole, pieced):
+        for key in [k for k in a if k.startswith(TRAINING) or k.startswith("eval/")]:
+            np.testing.assert_allclose(b[key], a[key], rtol=2e-5, atol=1e-6, err_msg=key)
+    config = runner.resume_config(whole_dir, {})
+    template = runner.make_train(config).init(initial_key(config))
+    for a, b in zip(*(jax.tree.leaves(checkpoint.restore(d, template, config))
+                      for d in (whole_dir, pieced_dir))):
+        np.testing.assert_array_equal(a, b)  # the same steps in the same order: the same run
+
+
+def test_a_stop_is_honoured_after_the_piece_in_flight_and_the_resume_is_exact(tmp_path, capsys):
+    reference, _, _ = _run(tmp_path, "reference", seconds=PIECED)
+    with pytest.raises(runner.Stopped):  # during the 2nd piece of the 2nd chunk
+        _run(tmp_path, "cut", seconds=PIECED, stop_at_call=7)
+    err = capsys.readouterr().err
+    assert "stopping after the current piece, then saving a checkpoint" in err
+    assert "no checkpoint is saved yet" not in err  # the chunk at 400 was saved
+    run_dir = tmp_path / "cut"
+    assert checkpoint.latest_step(run_dir) == 200 + 4 * (50 + 20)  # not the 1,000 of the chunk's end
+    _run(tmp_path, "cut", seconds=PIECED, resume=True)
+    cut, full = read_metrics(run_dir), read_metrics(reference)
+    assert [r["env_steps"] for r in cut] == [400, 480, *[r["env_steps"] for r in full[1:]]]
+    for a, b in zip(full[2:], cut[3:]):  # after the record the resume completed, the same records
+        for key in [k for k in a if k.startswith(TRAINING) or k.startswith("eval/")]:
+            np.testing.assert_allclose(b[key], a[key], rtol=2e-5, atol=1e-6, err_msg=key)
+    config = runner.resume_config(reference, {})
+    template = runner.make_train(config).init(initial_key(config))
+    for a, b in zip(*(jax.tree.leaves(checkpoint.restore(d, template, config)) for d in (reference, run_dir))):
+        np.testing.assert_array_equal(a, b)
