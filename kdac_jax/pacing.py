@@ -1,5 +1,5 @@
 """How long a run takes on this device, and chunks cut to a time: a run logs one record per
-`log_every` env steps, but on a slow device (a paper-sized run on a CPU: about 16 s per vectorised
+`log_every` env steps, but on a slow device (a paper-sized run on a CPU: about 40 s per vectorised
 step of 64 envs) one such chunk lasts many minutes, and a stop would wait for it. The runner then
 trains each record's chunk in pieces of a whole number of vectorised steps, short enough that a
 stop is honoured within about `STOP_WITHIN_S` seconds, and merges the pieces' metrics into the
@@ -18,10 +18,12 @@ import numpy as np
 STOP_WITHIN_S = 30.0
 """A stop (SIGINT, SIGTERM, SIGHUP) waits at most about this long for the piece in flight."""
 
-CPU_FLOPS_PER_CORE = 14e9
-"""Float32 FLOP/s one CPU core sustains in the update's matrix products: a paper-sized update
-(batch 256, N 200, n 50, two 256-wide layers, ant's 27 + 8 inputs; 7.3 GFLOP by `update_flops`)
-ran at 3.8 updates/s on 2 cores (docs/BENCHMARKS.md, the CPU update-only measurement)."""
+CPU_FLOPS_PER_CORE = 5.8e9
+"""Float32 FLOP/s of the update's matrix products that one CPU core sustains inside a training
+chunk: the main command (`--env ant --num_envs 64`: batch 256, N 200, n 50, two 256-wide layers,
+7.3 GFLOP an update by `update_flops`) trained 1.57 updates/s on 2 cores, 40.7 s per vectorised
+step of 64 updates (docs/BENCHMARKS.md); update-only scans run 2.4x that rate (the chunk adds
+the MJX step and the replay buffer's gathers)."""
 
 
 def _mlp_flops(rows: int, sizes) -> int:

@@ -61,9 +61,24 @@ def test_evaluate_repeats_the_logged_final_evaluation_and_films_it(two_seed_run,
     (["{run}", "--video", "{tmp}/v.gif", "--seed_index", "5"],
      "--seed_index 5 is invalid: this run has 2 seed(s), 0 to 1"),
 ])
-def test_bad_input_is_refused_with_a_message(two_seed_run, tmp_path, args, message):
+def test_bad_input_is_refused_with_a_message(two_seed_run, tmp_path, capsys, args, message):
+    # `evaluate.main`, what `python -m kdac_jax.evaluate` runs, in this process (an interpreter
+    # per case would mostly import jax); the next test runs two cases through the real module
+    try:
+        code = evaluate.main([a.format(run=two_seed_run, tmp=tmp_path) for a in args])
+    except SystemExit as stop:  # argparse's own errors
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2 and message in err, err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{run}", "--episodes", "0"], "--episodes 0 is invalid: must be >= 1"),
+    (["{run}", "--step", "7"], "checkpoint 7 in")])
+def test_bad_input_through_the_module(two_seed_run, tmp_path, args, message):
     proc = _cli(*[a.format(run=two_seed_run, tmp=tmp_path) for a in args])
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not list(tmp_path.iterdir())
 
 

@@ -1,10 +1,11 @@
 """One short real-MJX run per paper environment: few envs, few steps, tiny nets; shapes and finite metrics.
 
-Each compile of the MJX step costs 10-40 s of CPU, so each program holding one is compiled for
-the envs where it adds something: the training chunk for every env, which must then train from the
-freshly reset carry without a second trace (the stepped state keeps reset's types); the
-uniform-random warmup and the evaluation rollout (the same code for every env, nothing
-env-specific beyond the step) for ant only.
+Each compile of the MJX step costs 10-40 s of CPU, so only the programs that put the env's step to
+a new use are compiled here: the reset (init) and the training chunk, which must train from the
+freshly reset carry without a second trace (the stepped state keeps reset's types). The warmup and
+the evaluation rollout run the same vectorised step in the same code for every env; they are
+tested on the local envs (tests/test_trainer.py, tests/test_evaluation.py), the rollout on MJX ant
+by the notebook test.
 """
 
 import jax
@@ -30,23 +31,16 @@ def test_mjx_env_trains_and_checkpoints(env, tmp_path):
     obs_size, action_size = SIZES[env]
     assert (trainer.venv.obs_size, trainer.venv.action_size) == (obs_size, action_size)
     carry = trainer.init(jax.random.PRNGKey(0))
-    warmup = 40 if env == "ant" else 0
-    if warmup:
-        carry = trainer.warmup(carry)
     assert carry.buffer.data.obs.shape == (100, obs_size)
     assert carry.buffer.data.action.shape == (100, action_size)
     for _ in range(3):
         carry, metrics = trainer.train_chunk(carry)
-    assert int(metrics["env_steps"]) == warmup + 3 * 20 == int(carry.buffer.size)
+    assert int(metrics["env_steps"]) == 3 * 20 == int(carry.buffer.size)
     for key in ("training/critic_loss", "training/actor_loss", "training/q_clip"):
         assert np.isfinite(float(metrics[key])), key
     assert traces["train_chunk"] == 1
     stored = np.asarray(carry.buffer.data.next_obs[: int(carry.buffer.size)])
     assert np.all(np.isfinite(stored))
-    if env == "ant":
-        result = trainer.evaluate(carry, jax.random.PRNGKey(1))
-        assert np.isfinite(float(result["eval/episode_return"]))
-        assert 1 <= float(result["eval/episode_length"]) <= 30
     # the MJX state (with its zero-size arrays) survives a checkpoint round trip
     saver = checkpoint.Checkpointer(tmp_path, config)
     saver.save(carry)

@@ -44,7 +44,7 @@ def test_a_paper_sized_cpu_run_is_estimated_slow_and_cut_into_pieces(monkeypatch
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     config = make_config({"env": "ant", "num_envs": 64})
     seconds = pacing.seconds_per_env_step(config, 27, 8, "cpu")
-    assert 12 < seconds < 22  # 64 updates at the 3.8 updates/s measured on 2 cores: 16.8 s
+    assert 30 < seconds < 50  # 64 updates at the 1.57 updates/s measured on 2 cores: 40.7 s
     assert pacing.seconds_per_env_step(config, 27, 8, "gpu") is None
     assert config.chunk_env_steps == 156 and pacing.piece_length(156, seconds) == 1
     assert pacing.piece_length(156, 2.0) == 13  # the longest divisor of 156 within 30 s
