@@ -224,7 +224,7 @@ class _Sinks:
         if self.bar.disable:
             rate = (env_steps - self.start_steps) / (time.time() - self.loop_start)
             _say(_progress_line(self.run_dir.name, env_steps, self.config.end_env_steps, metrics,
-                                self.last_eval, rate))
+                                self.last_eval, rate, self.config.num_members))
         self.bar.update(steps_done)
         self.bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
                              ups=f"{metrics['training/updates_per_s']:.0f}",
@@ -372,10 +372,13 @@ def _eval_text(metrics: dict) -> str:
     return ", ".join(f"{label.rstrip('/')} {v:.1f}".strip() for label, v in returns)
 
 
-def _progress_line(name, env_steps, end_steps, metrics, last_eval, steps_per_s) -> str:
+def _progress_line(name, env_steps, end_steps, metrics, last_eval, steps_per_s, agents: int) -> str:
+    """One plain line per chunk: each agent's env steps, the rates of all agents together, the
+    ETA (of every agent, as they run side by side)."""
     eta = (end_steps - env_steps) / steps_per_s if steps_per_s > 0 else float("nan")
-    return (f"{name}: {env_steps:,}/{end_steps:,} env steps, {metrics['training/sps']:,.0f} steps/s, "
-            f"{metrics['training/updates_per_s']:,.0f} updates/s, last eval "
+    over = f" over {agents} agents" if agents > 1 else ""
+    return (f"{name}: {env_steps:,}/{end_steps:,} env steps, {metrics['training/sps']:,.0f} steps/s"
+            f"{over}, {metrics['training/updates_per_s']:,.0f} updates/s{over}, last eval "
             f"{last_eval or '-'}, ETA {_duration(eta)}")
 
 

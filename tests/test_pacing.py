@@ -117,6 +117,7 @@ def test_a_run_in_pieces_logs_what_whole_chunks_log(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "is slow for these sizes: about 3.0 s per vectorised step of 4 envs x 2 updates, 2 agents" in err
     assert "trains in pieces of 10 vectorised steps" in err and "measured: " in err
+    assert "pieced: 400/1,400 env steps, " in err and " steps/s over 2 agents, " in err
     assert whole_calls == 6 and pieced_calls == 5 * whole_calls  # 5 pieces of 10 a chunk of 50
     whole, pieced = read_metrics(whole_dir), read_metrics(pieced_dir)
     assert [r["env_steps"] for r in whole] == [r["env_steps"] for r in pieced]
