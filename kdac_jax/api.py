@@ -92,10 +92,10 @@ def check_buffer_fits(config: config_lib.KDACConfig, num_devices: int) -> None:
 
     obs_size, action_size = envs.env_sizes(config)
     total = config.num_members * replay_buffer.buffer_bytes(config.buffer_size, obs_size, action_size)
-    per_device = total // num_devices
-    free, where = free_memory(jax.local_devices()[0])
-    places = [(per_device, free, where + (" (per device)" if num_devices > 1 else ""), "")]
-    if config.checkpoint_buffer and jax.local_devices()[0].platform != "cpu":
+    device = jax.local_devices()[0]
+    free, where = free_memory(device)
+    places = [(total // num_devices, free, where + (" (per device)" if num_devices > 1 else ""), "")]
+    if config.checkpoint_buffer and device.platform != "cpu":
         places.append((total, host_available_memory(), "the host (where each checkpoint copies it)",
                        ", or set checkpoint_buffer=false"))
     size = lambda n: f"{n / 2**30:,.1f} GiB" if n >= 2**30 else f"{n / 2**20:,.1f} MiB"

@@ -22,8 +22,8 @@ CPU_FLOPS_PER_CORE = 5.8e9
 """Float32 FLOP/s of the update's matrix products that one CPU core sustains inside a training
 chunk: the main command (`--env ant --num_envs 64`: batch 256, N 200, n 50, two 256-wide layers,
 7.3 GFLOP an update by `update_flops`) trained 1.57 updates/s on 2 cores, 40.7 s per vectorised
-step of 64 updates (docs/BENCHMARKS.md); update-only scans run 2.4x that rate (the chunk adds
-the MJX step and the replay buffer's gathers)."""
+step of 64 updates, in the slower of two measured runs (the other: 30.5 s; docs/BENCHMARKS.md);
+update-only scans run 1.8-2.4x that rate (the chunk adds the MJX step and the buffer's gathers)."""
 
 
 def _mlp_flops(rows: int, sizes) -> int:

@@ -175,17 +175,14 @@ def _slow_device_line(config, seconds: float, piece: int, steps_left: int) -> st
     device = jax.devices()[0]
     return (f"this {device.platform.upper()} ({os.cpu_count()} cores) is slow for these sizes: about "
             f"{seconds:.1f} s per vectorised step of {config.num_envs} envs x "
-            f"{config.updates_per_env_step} updates{_agents_text(config)} (estimated from the update's "
+            f"{config.updates_per_env_step} updates"
+            f"{f', {config.num_members} agents' if config.num_members > 1 else ''} (estimated from the update's "
             f"arithmetic), so the {steps_left * config.num_envs:,} env steps to go take about "
             f"{pacing.duration_text(seconds * steps_left)} and one log record of "
             f"{config.chunk_env_steps * config.num_envs:,} steps about "
             f"{pacing.duration_text(seconds * config.chunk_env_steps)}; it trains in pieces of {piece} "
             f"vectorised step{'s' * (piece > 1)} (about {pacing.duration_text(seconds * piece)}), "
             "so a stop waits at most one piece; the measured rate follows the first piece")
-
-
-def _agents_text(config) -> str:
-    return f", {config.num_members} agents" if config.num_members > 1 else ""
 
 
 def _measured_line(config, ready: _Ready, seconds: float, steps_left: int) -> str:
