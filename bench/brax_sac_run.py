@@ -2,15 +2,19 @@
 `python -m kdac_jax.plots` compares them with KDAC runs. Paper settings passed explicitly (brax defaults: gamma 0.9, lr 1e-4):
   python bench/brax_sac_run.py --env ant --seeds 0,1,2 --total_steps 1000000 --out_dir runs/sac-ant
 metrics.jsonl holds the seeds that finished; seed_<k>.partial.jsonl the running seed's evaluations so
-far (rewritten after each, removed when the seed ends), so a run cut mid-seed keeps its curve.
+far (rewritten after each, removed when the seed ends), so a run cut mid-seed keeps its curve;
+summary.json the command, commit, device and each finished seed's wall time.
+Seeds run in separate commands (one GPU command each) are joined into one group's files with
+  python bench/brax_sac_run.py --merge runs/sac-ant-0,runs/sac-ant-1,runs/sac-ant-2 --out_dir runs/sac-ant
 """
 
 import argparse
 import json
 import pathlib
+import sys
 import time
 
-from common import shim_device_put_replicated
+from common import code_version, device_info, shim_device_put_replicated
 
 
 def main():
@@ -25,7 +29,11 @@ def main():
     parser.add_argument("--warmup_steps", type=int, default=10_000)
     parser.add_argument("--episode_length", type=int, default=1000)
     parser.add_argument("--out_dir", required=True)
+    parser.add_argument("--merge", default=None,
+                        help="comma-separated output dirs of earlier runs, joined into --out_dir")
     args = parser.parse_args()
+    if args.merge:
+        return merge([pathlib.Path(d) for d in args.merge.split(",")], pathlib.Path(args.out_dir))
 
     from brax import envs
     from brax.training.agents.sac import train as sac
@@ -34,7 +42,8 @@ def main():
     out = pathlib.Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=False)
     seeds = [int(s) for s in args.seeds.split(",")]
-    curves = {}
+    curves, summary = {}, {"command": " ".join(["python", *sys.argv]), "commit": code_version(),
+                            **device_info(), "seeds": {}}
     for seed in seeds:  # one after another; the log is rewritten after each (a cut run keeps them)
         start, curve = time.time(), []
         partial = out / f"seed_{seed}.partial.jsonl"  # the running seed's evaluations so far
@@ -52,7 +61,37 @@ def main():
                   seed=seed, progress_fn=record)
         curves[seed] = curve
         write_log(out / "metrics.jsonl", curves)
+        summary["seeds"][str(seed)] = {"wall_s": time.time() - start, "final": curve[-1][1],
+                                       "env_steps": curve[-1][0]}
+        write_json(out / "summary.json", summary)
         partial.unlink(missing_ok=True)
+
+
+def merge(dirs: list, out: pathlib.Path) -> None:
+    """One group's metrics.jsonl and summary.json from runs of one seed each (or several), in the
+    order given; every run must have finished its seeds on the same evaluation steps."""
+    curves, summaries = {}, []
+    for d in dirs:
+        summary = json.loads((d / "summary.json").read_text())
+        records = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+        for j, seed in enumerate(summary["seeds"]):
+            if seed in curves:
+                raise SystemExit(f"error: seed {seed} is in two of the merged runs ({d})")
+            curves[seed] = [(r["env_steps"], r[f"eval/episode_return/seed_{j}"], r["wall_s"])
+                            for r in records]
+        summaries.append(summary)
+    steps = {s: [c[0] for c in curve] for s, curve in curves.items()}
+    if len({tuple(v) for v in steps.values()}) != 1:
+        raise SystemExit(f"error: the runs evaluated at different env steps: {steps}")
+    out.mkdir(parents=True, exist_ok=False)
+    write_log(out / "metrics.jsonl", curves)
+    write_json(out / "summary.json", {"runs": summaries,
+                                      "seeds": {k: v for s in summaries for k, v in s["seeds"].items()}})
+
+
+def write_json(path, value) -> None:
+    path.with_suffix(".tmp").write_text(json.dumps(value, indent=2) + "\n")
+    path.with_suffix(".tmp").replace(path)
 
 
 def write_log(path, curves: dict) -> None:
