@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import add_update_shape_arguments, median_seconds, write_results
-from kdac_jax import fused_target, learner, losses
+from kdac_jax import fused_target, kdac, losses
 from kdac_jax.config import make_config
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))
@@ -28,9 +28,9 @@ from test_fused_target import awkward_quantiles  # noqa: E402  (the tests' awkwa
 
 def target_path(target_kernel: str):
     """The learner's own eq.-25 target from the critic's pass ([2B, 1 + n, N] -> [B, N]) for one
-    target kernel (`learner.kl_target_from_pass`)."""
+    target kernel (`kdac.kl_target_from_pass`)."""
     config = make_config({"env": "ant", "target_kernel": target_kernel})
-    return learner.kl_target_from_pass(config, losses.sort_quantiles)
+    return kdac.kl_target_from_pass(config, losses.sort_quantiles)
 
 
 def check(q, reward, discount, eta) -> dict:

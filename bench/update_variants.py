@@ -1,11 +1,12 @@
 """Gradient-update throughput of learner variants side by side in one process: no env and no replay
 buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what differs is the update.
 
-  python bench/update_variants.py --base OLD/kdac_jax/learner.py --out FILE
+  python bench/update_variants.py --base OLD/kdac_jax/kdac.py --out FILE
 Variants: the current learner in float32, with `target_dtype=bfloat16`, with
 `quantile_head=monotone` (no sorts), on a CUDA GPU with `sort_kernel=cuda` and with
 `target_kernel=cuda`, and, with --base, an
-earlier `learner.py` (loaded from its file; it must work with this checkout's other modules).
+earlier `kdac.py` (loaded from its file; it must offer `make_kdac` and work with this checkout's
+other modules).
 """
 
 import argparse
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 
 from common import add_set_argument, set_overrides, timed_compile, write_results
 from profile_update import kernel_summary
-from kdac_jax import learner as learner_lib
+from kdac_jax import kdac
 from kdac_jax.config import make_config
 from kdac_jax.replay_buffer import Transition
 
@@ -36,13 +37,13 @@ def random_batches(key, count, batch_size, obs_size, action_size) -> Transition:
                       terminated=jnp.zeros((count, batch_size)))
 
 
-def time_updates(learner, batches, num_clipped, repeats, unroll=1, trace_top=0) -> dict:
+def time_updates(learner, batches, num_clipped, eta, repeats, unroll=1, trace_top=0) -> dict:
     """Median time of one `lax.scan` over `batches`; with `trace_top` > 0 also a traced further scan
     with its GPU kernels summed (`profile_update.kernel_summary`, that many largest kernels)."""
     keys = jax.random.split(jax.random.PRNGKey(1), batches.reward.shape[0])
 
     def run(state):
-        body = lambda s, xs: (learner.update(s, xs[0], xs[1], num_clipped)[0], None)
+        body = lambda s, xs: (learner.step(s, xs[0], xs[1], num_clipped, eta)[0], None)
         return jax.lax.scan(body, state, (batches, keys), unroll=unroll)[0]
 
     state = learner.init(jax.random.PRNGKey(0))
@@ -77,7 +78,7 @@ def main():
     parser.add_argument("--action_size", type=int, default=8)
     parser.add_argument("--updates", type=int, default=500, help="updates per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--base", default=None, help="an earlier learner.py to compare with")
+    parser.add_argument("--base", default=None, help="an earlier kdac.py to compare with")
     add_set_argument(parser, "config fields (paper settings otherwise), e.g. num_quantiles=8")
     parser.add_argument("--out", default="bench/results/update_variants.json")
     args = parser.parse_args()
@@ -85,28 +86,28 @@ def main():
     batches = random_batches(jax.random.PRNGKey(2), args.updates, config.batch_size,
                              args.obs_size, args.action_size)
     num_clipped = jnp.int32(int(config.k_start * config.num_quantiles))
-    variants = {"current_fp32": learner_lib.make_learner(config, args.obs_size, args.action_size),
-                "current_bf16_target": learner_lib.make_learner(
+    variants = {"current_fp32": kdac.make_kdac(config, args.obs_size, args.action_size),
+                "current_bf16_target": kdac.make_kdac(
                     dataclasses.replace(config, target_dtype="bfloat16"), args.obs_size,
                     args.action_size),
-                "monotone_head": learner_lib.make_learner(
+                "monotone_head": kdac.make_kdac(
                     dataclasses.replace(config, quantile_head="monotone"), args.obs_size,
                     args.action_size)}
     if jax.default_backend() == "gpu":
         for name, field in (("cuda_sort", "sort_kernel"), ("fused_target", "target_kernel")):
-            variants[name] = learner_lib.make_learner(
+            variants[name] = kdac.make_kdac(
                 dataclasses.replace(config, **{field: "cuda"}), args.obs_size, args.action_size)
     if args.base:
         spec = importlib.util.spec_from_file_location("base_learner", args.base)
         base = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(base)
-        variants = {"base_fp32": base.make_learner(config, args.obs_size, args.action_size),
+        variants = {"base_fp32": base.make_kdac(config, args.obs_size, args.action_size),
                     **variants}
     rows = []
     for name, learner in variants.items():
         rows.append({"variant": name, "batch_size": config.batch_size,
                      "num_quantiles": config.num_quantiles, "mc_samples": config.mc_samples,
-                     **time_updates(learner, batches, num_clipped, args.repeats)})
+                     **time_updates(learner, batches, num_clipped, config.eta, args.repeats)})
         print(f"{name:>20}: {rows[-1]['updates_per_s']:8,.0f} updates/s "
               f"({rows[-1]['us_per_update']:.0f} us), compile {rows[-1]['compile_s']:.1f} s, "
               f"spread {rows[-1]['spread']:.1%}", flush=True)

@@ -1,5 +1,5 @@
-"""The env-independent agent of a run: its carry, the `Agent` (act, store, learn, the K schedule),
-chunk metrics and keys, shared by the MJX trainer (`kdac_jax.mjx_trainer`) and the host-env
+"""The env-independent agent of a run: its carry, the `Agent` (act, store, learn around the run's
+`learner.Learner`), chunk metrics and keys, shared by the MJX trainer (`kdac_jax.mjx_trainer`) and the host-env
 trainer (`kdac_jax.host_trainer`), neither of which imports the other (`kdac_jax.trainer` picks one).
 """
 
@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from kdac_jax import losses, replay_buffer
+from kdac_jax import replay_buffer
 from kdac_jax.envs import EnvState, VectorEnv
-from kdac_jax.learner import Learner, TrainState
+from kdac_jax.learner import Learner
 from kdac_jax.sharding import split_along_devices
 
 
@@ -21,32 +21,24 @@ from kdac_jax.sharding import split_along_devices
 class TrainingCarry:
     """Everything a run needs to continue exactly: learner, buffer, envs, rng key, counters."""
 
-    train_state: TrainState
+    train_state: struct.PyTreeNode
+    """The learner's state (`Learner.init`)."""
     buffer: replay_buffer.ReplayBuffer
     env_state: EnvState
     key: jax.Array
     env_steps: jax.Array
 
 
-@struct.dataclass
-class Hyperparams:
-    """The settings the agents of one program may differ in (`KDACConfig.sweep`): float32 values
-    passed into the compiled program, so one program serves every agent. Scalars for one agent,
-    [M] arrays along the agent axis for M agents."""
-
-    k_start: jax.Array
-    k_end: jax.Array
-    eta: jax.Array
-
-
-def member_hyperparams(config) -> Hyperparams:
-    """Each agent's k_start, k_end and eta (agent m of `config.member_configs()`), float32 on the
-    host: as constants of the compiled program they cost nothing per step. The single run and a
-    sweep's agent compute eq. 23 from the same float32 values, so they clip the same K."""
+def member_hyperparams(config) -> dict:
+    """Each agent's values of the learner's traced fields (`config.sweepable`; agent m of
+    `config.member_configs()`), float32 on the host: the settings the agents of one program may
+    differ in (`KDACConfig.sweep`). As constants of the compiled program they cost nothing per
+    step, and the single run and a sweep's agent compute from the same float32 values. Scalars for
+    one agent, [M] arrays along the agent axis for M agents."""
     members = config.member_configs()
     values = {name: np.array([getattr(m, name) for m in members], np.float32)
-              for name in ("k_start", "k_end", "eta")}
-    return Hyperparams(**{k: v if len(members) > 1 else v[0] for k, v in values.items()})
+              for name in config.sweepable}
+    return {k: v if len(members) > 1 else v[0] for k, v in values.items()}
 
 
 def ignore_trace(name: str) -> None:
@@ -70,21 +62,20 @@ class Trainer:
 
 @dataclasses.dataclass(frozen=True)
 class Agent:
-    """The env-independent agent, shared by the MJX and the host trainers: how it acts, stores,
-    learns, and which K of eq. 23 it clips at each step count.
+    """The env-independent agent, shared by the MJX and the host trainers: how it acts, stores and
+    learns.
 
     - `init(key, learner_key, env_state) -> carry`: fresh networks (from `learner_key`) and an
       empty buffer; `key` becomes the carry's key;
     - `random_action(carry) -> (key, action)`: uniform in [-1, 1] (warmup);
-    - `act(carry, obs) -> (key, action, update_key)`: the target actor pi(s; phi-) (Algorithm 1
-      acts with the target actor) or, with `act_with=online`, pi(s; phi), plus `explore_noise`;
+    - `act(carry, obs) -> (key, action, update_key)`: the learner's acting policy (`Learner.act`);
     (both return the carry's next key rather than the carry: on the host path a jitted function
     that returned the undonated carry would copy the whole replay buffer every env step);
     - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
     - `learn(carry, update_key, hparams) -> (carry, metrics)`: `updates_per_env_step` gradient
-      steps on batches from the buffer, at the K of eq. 23 for the carry's step count;
-    - `clipped_at(env_steps, hparams) -> K` (eq. 23).
-    `hparams` is one agent's `Hyperparams` (scalars).
+      steps on batches from the buffer, at the carry's step count;
+    - `value(carry, obs, action, hparams) -> [B]`: the learner's Q estimate at the carry's step count.
+    `hparams` is one agent's traced hyperparameters (`member_hyperparams`, scalars).
     """
 
     init: Callable
@@ -92,15 +83,11 @@ class Agent:
     act: Callable
     store: Callable
     learn: Callable
-    clipped_at: Callable
+    value: Callable
 
 
 def make_agent(config, learner: Learner, mesh=None) -> Agent:
     action_size = learner.action_size
-
-    def clipped_at(env_steps, hparams: Hyperparams):
-        return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
-                                            hparams.k_start, hparams.k_end, config.k_decay)
 
     def init(key, learner_key, env_state) -> TrainingCarry:
         return TrainingCarry(
@@ -116,26 +103,19 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
 
     def act(carry: TrainingCarry, obs):
         key, act_key, update_key = jax.random.split(carry.key, 3)
-        ts = carry.train_state
-        params = ts.target_actor_params if config.act_with == "target" else ts.actor_params
-        action = learner.policy(params, obs)
-        if config.explore_noise > 0:
-            noise = config.explore_noise * jax.random.normal(act_key, action.shape)
-            action = jnp.clip(action + noise, -1.0, 1.0)
-        return key, action, update_key
+        return key, learner.act(carry.train_state, obs, act_key), update_key
 
     def store(carry: TrainingCarry, transition) -> TrainingCarry:
         with jax.named_scope("replay_insert"):
             buffer = replay_buffer.insert(carry.buffer, transition)
         return carry.replace(buffer=buffer, env_steps=carry.env_steps + config.num_envs)
 
-    def sgd_step(train_state, batch, key, num_clipped, eta):
+    def sgd_step(train_state, batch, key, env_steps, hparams):
         if mesh is not None:  # each device computes the loss of its part of the batch
             batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
-        return learner.update(train_state, batch, key, num_clipped, eta)
+        return learner.update(train_state, batch, key, env_steps, hparams)
 
-    def learn(carry: TrainingCarry, update_key, hparams: Hyperparams):
-        num_clipped = clipped_at(carry.env_steps, hparams)
+    def learn(carry: TrainingCarry, update_key, hparams: dict):
         sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(
             jax.random.split(update_key, config.updates_per_env_step)), 1, 0)
         # All of this env step's batches are drawn up front (the buffer does not change between
@@ -144,32 +124,34 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
             batches = jax.vmap(lambda k: replay_buffer.sample(carry.buffer, k, config.batch_size))(
                 sample_keys)
         train_state, metrics = jax.lax.scan(
-            lambda ts, xs: sgd_step(ts, *xs, num_clipped, hparams.eta), carry.train_state,
+            lambda ts, xs: sgd_step(ts, *xs, carry.env_steps, hparams), carry.train_state,
             (batches, update_keys))
-        metrics = jax.tree.map(jnp.mean, metrics)
-        metrics["num_clipped"] = num_clipped
-        return carry.replace(train_state=train_state), metrics
+        # a step's metric: the mean over its gradient steps, or the last of the learner's last_metrics
+        return carry.replace(train_state=train_state), {
+            name: value[-1] if name in learner.last_metrics else jnp.mean(value)
+            for name, value in metrics.items()}
+
+    def value(carry: TrainingCarry, obs, action, hparams: dict):
+        return learner.value(carry.train_state, obs, action, carry.env_steps, hparams)
 
     return Agent(init=init, random_action=random_action, act=act, store=store,
-                         learn=learn, clipped_at=clipped_at)
+                 learn=learn, value=value)
 
 
-def chunk_metrics(carry: TrainingCarry, per_step: dict) -> dict:
-    """A chunk's logged metrics from its per-env-step ones (leading axis = env step): means, the
-    last K, the episodes that ended and their mean return, finiteness flags, the step count."""
+def chunk_metrics(learner: Learner, carry: TrainingCarry, per_step: dict) -> dict:
+    """A chunk's logged metrics from its per-env-step ones (leading axis = env step): means (the
+    last value of the learner's `last_metrics`), the episodes that ended and their mean return,
+    finiteness flags of the learner's parts (`training/finite_<part>`), the step count."""
     per_step = dict(per_step)
     episodes = jnp.sum(per_step.pop("episode_count"))
     return_sum = jnp.sum(per_step.pop("episode_return_sum"))
-    metrics = {f"training/{name}": jnp.mean(value) for name, value in per_step.items()}
-    metrics["training/num_clipped"] = per_step["num_clipped"][-1]
+    metrics = {f"training/{name}": value[-1] if name in learner.last_metrics else jnp.mean(value)
+               for name, value in per_step.items()}
     metrics["training/episodes"] = episodes
     metrics["training/episode_return"] = jnp.where(
         episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
-    ts = carry.train_state
-    metrics["training/finite_critic"] = _all_finite(
-        (per_step["critic_loss"], ts.critic_params, ts.target_critic_params))
-    metrics["training/finite_actor"] = _all_finite(
-        (per_step["actor_loss"], ts.actor_params, ts.target_actor_params))
+    for part, tree in learner.finite_parts(carry.train_state, per_step).items():
+        metrics[f"training/finite_{part}"] = _all_finite(tree)
     metrics["env_steps"] = carry.env_steps
     return metrics
 

@@ -41,18 +41,14 @@ def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
 
 def check_this_process(config: config_lib.KDACConfig) -> None:
     """What only the running process can tell, before any compile: the devices exist, the replay
-    buffers fit in their memory, and the CUDA kernels asked for (sort_kernel=cuda,
-    target_kernel=cuda) can run and are built."""
-    from kdac_jax import cuda_sort, fused_target, runner, sharding
+    buffers fit in their memory, and the CUDA kernels the learner's settings ask for
+    (`algorithms.Algorithm.cuda_kernels`; KDAC: sort_kernel, target_kernel) can run and are built."""
+    from kdac_jax import algorithms, runner, sharding
 
     runner.use_compilation_cache(config)  # the checks below may compile (an env's reset)
     num_devices = sharding.resolve_num_devices(config)
     check_buffer_fits(config, num_devices)
-    kernels = {"sort_kernel": (config.sort_kernel, cuda_sort),
-               "target_kernel": (fused_target.resolve(config), fused_target)}
-    for field, (name, kernel) in kernels.items():
-        if name != "cuda":
-            continue
+    for field, kernel in algorithms.of(config).cuda_kernels(config).items():
         if num_devices > 1:  # XLA would gather every sharded operand of the custom call
             raise config_lib.ConfigError(
                 f"{field}='cuda' is invalid with {num_devices} devices: the kernel has no "

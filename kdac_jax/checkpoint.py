@@ -8,7 +8,6 @@ import contextlib
 import pathlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from absl import logging as absl_logging
@@ -176,28 +175,30 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0, setting: 
     for a multi-seed run, the agent `seed_index`; for a sweep, seed `seed_index` of the setting
     labelled `setting` (its folder name under sweep/).
 
-    Restores only the actor parameters: no optimiser, replay buffer or environment is built.
+    Restores only the policy's parameters (the learner state's `actor_params`): no optimiser,
+    replay buffer or environment is built.
     Returns (policy, config).
     """
+    from kdac_jax.algorithms import make_policy
     from kdac_jax.envs import env_sizes
-    from kdac_jax.networks import Actor
 
     config = load_config(run_dir, step)
     step = require_step(run_dir, step)
     obs_size, action_size = env_sizes(config)
-    actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
-    template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))
+    policy = make_policy(config, action_size)
+    template = jax.eval_shape(lambda key: policy.init(key, obs_size), jax.random.PRNGKey(0))
     if not 0 <= seed_index < config.num_seeds:
         raise CheckpointError(f"seed_index={seed_index} is invalid: the run has "
                               f"{config.num_seeds} seed(s) (0 to {config.num_seeds - 1})")
     agent = _agent_index(config, seed_index, setting)
     if config.num_members > 1:
-        template = jax.tree.map(lambda x: jnp.zeros((config.num_members, *x.shape), x.dtype), template)
+        template = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct((config.num_members, *x.shape), x.dtype), template)
     params = restore_part(run_dir, step, {"train_state": {"actor_params": template}})[
         "train_state"]["actor_params"]
     if config.num_members > 1:
         params = jax.tree.map(lambda x: x[agent], params)
-    return jax.jit(lambda obs: actor.apply(params, obs)), config
+    return jax.jit(lambda obs: policy.apply(params, obs)), config
 
 
 def _agent_index(config, seed_index: int, setting: str | None) -> int:

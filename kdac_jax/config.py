@@ -23,8 +23,9 @@ INT32_MAX = 2**31 - 1
 FLOAT32_MAX = 3.4028234663852886e38
 HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
-SWEEPABLE = ("k_start", "k_end", "eta")
-"""Fields a sweep may vary: traced values of the compiled program, so its agents can differ in them."""
+ALGORITHMS = {"kdac": ("k_start", "k_end", "eta"), "ddpg": (), "td3": (), "sac": (), "tqc": ()}
+"""Algorithm name -> the fields its learner takes traced (`kdac_jax.algorithms` has the learners):
+what a sweep may vary, since the agents of one compiled program can differ only in those."""
 QUANTILE_HEADS = ("free", "monotone")
 """Critic output layers (`networks.QuantileCritic`)."""
 SORT_KERNELS = ("xla", "cuda")
@@ -67,6 +68,9 @@ def _state(default):
 class KDACConfig:
     """Every knob of a KDAC run. Defaults are the paper's (Tables II and III, ant preset)."""
 
+    algorithm: str = _state("kdac")
+    """The learner: kdac (the paper's), or a baseline of its Section IV (`kdac_jax.algorithms`);
+    each reads the fields its module's docstring names and ignores the others."""
     env: str = _state("ant")
     """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), one of the two cheap
     local ones (`point_mass`, a 2-D reaching task; `cartpole`, balancing), or gym:<id> for a
@@ -88,7 +92,8 @@ class KDACConfig:
     sweep: str = _state("")
     """Settings that differ between the agents of one program, each crossed with num_seeds seeds:
     space-separated axes `name=v1,v2`, crossed with each other, or `name/name=v1/v1,v2/v2` for
-    names that change together; names among k_start, k_end, eta. E.g. `k_start/k_end=0.1/0.01,0/0`
+    names that change together; names among the algorithm's traced fields (kdac: k_start, k_end,
+    eta; `ALGORITHMS`). E.g. `k_start/k_end=0.1/0.01,0/0`
     trains KDAC and its no-clip ablation as one program; each setting logs to
     <run dir>/sweep/<setting>/ as a num_seeds run would."""
 
@@ -166,6 +171,21 @@ class KDACConfig:
     act_with: str = "target"
     """Actor that collects experience: target, pi(s; phi-) as in the paper's Algorithm 1, or
     online, pi(s; phi) as in DDPG and TD3."""
+    policy_noise: float = 0.2
+    """TD3: std of the target policy smoothing noise added to pi(s'; phi-) (Fujimoto et al. 2018)."""
+    noise_clip: float = 0.5
+    """TD3: the smoothing noise is clipped to [-noise_clip, noise_clip]."""
+    policy_delay: int = 2
+    """TD3: critic steps per actor and target-network step."""
+    init_alpha: float = 1.0
+    """SAC, TQC: initial entropy temperature alpha, then learned towards the entropy -|A|."""
+    alpha_lr: float = 3e-4
+    """SAC, TQC: Adam learning rate of log alpha."""
+    num_critics: int = _state(5)
+    """TQC: critics of num_quantiles atoms each, pooled into one target (Kuznetsov et al. 2020)."""
+    drop_share: float = 0.08
+    """TQC: share of each critic's atoms dropped from the top of the pooled, sorted target: d / N
+    with d = round(drop_share x num_quantiles) per critic (TQC's own 2 of 25 is 0.08)."""
 
     log_every: int = 10_000
     """Environment steps per jitted training chunk; metrics are logged once per chunk."""
@@ -189,6 +209,11 @@ class KDACConfig:
     wandb_project: str = ""
     """Weights & Biases project to log every record to as well (needs the `wandb` extra); a
     resumed run continues the same W&B run; empty: off."""
+
+    @property
+    def sweepable(self) -> tuple[str, ...]:
+        """The fields this run's learner takes traced (`ALGORITHMS`), which a sweep may vary."""
+        return ALGORITHMS.get(self.algorithm, ())
 
     @property
     def host_env(self) -> bool:
@@ -229,11 +254,13 @@ class KDACConfig:
         for axis in self.sweep.split():
             names_text, sep, values_text = axis.partition("=")
             names = names_text.split("/")
-            bad = [n for n in names if n not in SWEEPABLE]
+            bad = [n for n in names if n not in self.sweepable]
             if not sep or not values_text or bad or not names_text:
+                among = (f"names among {', '.join(self.sweepable)}" if self.sweepable else
+                         f"a name, but algorithm={self.algorithm} takes no traced field")
                 raise ConfigError(
                     f"sweep={self.sweep!r} is invalid: axis {axis!r} must look like name=v1,v2 or "
-                    f"name/name=v1/v1,v2/v2 with names among {', '.join(SWEEPABLE)}"
+                    f"name/name=v1/v1,v2/v2 with {among}"
                     + (f" (unknown {', '.join(repr(n) for n in bad)})" if bad and names_text else ""))
             repeated = sorted(seen.intersection(names)) or sorted(
                 {n for n in names if names.count(n) > 1})
@@ -313,6 +340,8 @@ class KDACConfig:
             if not ok:
                 raise ConfigError(f"{field}={getattr(self, field)!r} is invalid: {allowed}")
 
+        need(self.algorithm in ALGORITHMS, "algorithm", f"must be one of {', '.join(ALGORITHMS)}")
+
         for field in (f.name for f in dataclasses.fields(self)):
             value = getattr(self, field)
             need(not isinstance(value, float) or math.isfinite(value), field, "must be finite")
@@ -336,7 +365,8 @@ class KDACConfig:
              "must be a non-empty list of positive widths")
         need(all(w > 0 for w in self.critic_hidden) and self.critic_hidden, "critic_hidden",
              "must be a non-empty list of positive widths")
-        for field in ("actor_lr", "critic_lr", "eta", "k_decay", "huber_kappa"):
+        for field in ("actor_lr", "critic_lr", "eta", "k_decay", "huber_kappa", "init_alpha",
+                      "alpha_lr"):
             need(getattr(self, field) > 0, field, "must be > 0")
         need(0.0 <= self.discount <= 1.0, "discount", "must be in [0, 1]")
         need(0.0 < self.target_smoothing <= 1.0, "target_smoothing", "must be in (0, 1]")
@@ -346,6 +376,16 @@ class KDACConfig:
         need(self.mc_noise_std >= 0, "mc_noise_std", "must be >= 0")
         need(self.explore_noise >= 0, "explore_noise", "must be >= 0")
         need(self.act_with in ("target", "online"), "act_with", "must be target or online")
+        need(self.policy_noise >= 0, "policy_noise", "must be >= 0")
+        need(self.noise_clip >= 0, "noise_clip", "must be >= 0")
+        need(self.policy_delay >= 1, "policy_delay", "must be a positive integer")
+        need(self.num_critics >= 1, "num_critics", "must be a positive integer")
+        need(0.0 <= self.drop_share < 1.0, "drop_share", "must be in [0, 1)")
+        if self.algorithm in ("sac", "tqc"):  # a stochastic actor explores by sampling
+            need(self.act_with == "online", "act_with",
+                 f"must be online for algorithm={self.algorithm} (it has no target actor)")
+            need(self.explore_noise == 0, "explore_noise",
+                 f"must be 0 for algorithm={self.algorithm}, which explores by sampling its policy")
         need(self.update_ratio > 0, "update_ratio", "must be > 0")
         need(abs(self.update_ratio * self.num_envs - self.updates_per_env_step) < 1e-9
              and self.updates_per_env_step >= 1, "update_ratio",
@@ -537,7 +577,8 @@ def load_yaml(path, allow_empty: bool = True) -> dict:
 
 
 def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
-    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < file < overrides.
+    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < algorithm preset
+    (configs/algorithms/<algorithm>.yaml, where one exists) < file < overrides.
 
     The preset is chosen by the env named in the overrides (or in `config_file`); the envs of
     PRESET_ENVS must find theirs, any other env uses the defaults.
@@ -552,7 +593,10 @@ def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
         raise ConfigError(f"env={env!r}: its preset {str(preset_path(env))!r} is missing "
                           "(a broken install?); reinstall kdac-jax")
     from_preset = load_yaml(preset_path(env)) if preset_path(env).is_file() else {}
-    values = {**from_preset, **from_file, **overrides}
+    algorithm = overrides.get("algorithm", from_file.get("algorithm", KDACConfig.algorithm))
+    algorithm_preset = CONFIG_DIR / "algorithms" / f"{algorithm}.yaml"
+    from_algorithm = load_yaml(algorithm_preset) if algorithm_preset.is_file() else {}
+    values = {**from_preset, **from_algorithm, **from_file, **overrides}
     return KDACConfig(**values).validate()
 
 

@@ -63,7 +63,6 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
 
     from kdac_jax import checkpoint, config as config_lib
     from kdac_jax.agent import TrainingCarry, eval_key, initial_key
-    from kdac_jax.learner import TrainState
     from kdac_jax.trainer import make_train
 
     source, setting = _run_of(run_dir)
@@ -72,13 +71,10 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     config = dataclasses.replace(saved, eval_episodes=episodes or saved.eval_episodes).validate()
     trainer = make_train(config)
     shapes = jax.eval_shape(trainer.init, initial_key(config))
-    part = checkpoint.restore_part(source, step, {
-        "train_state": {"actor_params": shapes.train_state.actor_params,
-                        "critic_params": shapes.train_state.critic_params},
-        "env_steps": shapes.env_steps})
-    empty = {f.name: None for f in dataclasses.fields(TrainState)}
-    train_state = TrainState(**{**empty, **part["train_state"]})
-    carry = TrainingCarry(train_state=train_state, buffer=None, env_state=None, key=None,
+    # the learner's state (networks and optimisers) and the step count; not the buffer or the envs
+    part = checkpoint.restore_part(source, step, {"train_state": shapes.train_state,
+                                                  "env_steps": shapes.env_steps})
+    carry = TrainingCarry(train_state=part["train_state"], buffer=None, env_state=None, key=None,
                           env_steps=jnp.asarray(part["env_steps"]))
     if seed is None:
         key = eval_key(config, step)

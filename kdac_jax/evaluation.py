@@ -1,6 +1,6 @@
 """Deterministic evaluation: several full episodes in parallel, each scored until it first ends, and the
-overestimation measurement of the paper's Fig. 4: the critic's Q_clip(s, a) at the visited
-state-actions against the discounted return the policy actually obtained from them."""
+overestimation measurement of the paper's Fig. 4: the learner's value estimate (KDAC: Q_clip(s, a))
+at the visited state-actions against the discounted return the policy actually obtained from them."""
 
 import chex
 import jax
@@ -52,22 +52,23 @@ def untruncated_mask(alive, terminated, discount, tolerance=TRUNCATION_TOLERANCE
     return alive * jnp.maximum(terminated[None, :], far_from_limit[:, None].astype(jnp.float32))
 
 
-def make_evaluator(venv: VectorEnv, policy, q_clip, discount: float):
-    """Returns pure `evaluate(actor_params, critic_params, num_clipped, key) -> metrics`.
+def make_evaluator(venv: VectorEnv, policy, discount: float):
+    """Returns pure `evaluate(actor_params, value, key) -> metrics`.
 
     venv.num_envs episodes run from fresh resets for at most venv.episode_length steps with the
-    deterministic policy; rewards count until each episode terminates. `q_clip(critic_params, obs,
-    action, num_clipped) -> [E]` is the critic's clipped estimate (eqs. 22, 24).
+    deterministic `policy(actor_params, obs)`; rewards count until each episode terminates.
+    `value(obs, action) -> [E]` is the learner's estimate of Q (`Learner.value`; KDAC: the
+    clipped estimate of eqs. 22, 24).
     """
 
-    def evaluate(actor_params, critic_params, num_clipped, key):
+    def evaluate(actor_params, value, key):
         state = venv.reset(key).brax_state
 
         def step(carry, _):
             obs = carry[0].obs
             action = policy(actor_params, obs)
             carry, (reward, alive) = _advance(venv, carry, action)
-            return carry, (reward, alive, q_clip(critic_params, obs, action, num_clipped))
+            return carry, (reward, alive, value(obs, action))
 
         ones = jnp.ones((venv.num_envs,))
         (_, alive_after), (rewards, alive, q) = jax.lax.scan(

@@ -1,6 +1,6 @@
 """The trainer for `gym:` environments: gymnasium steps on the host, everything else stays jitted.
 
-Per vectorised env step: one jitted `act` (target actor), the host env step, then the jitted,
+Per vectorised env step: one jitted `act` (the learner's acting policy), the host env step, then the jitted,
 donated `store` (replay insert) and `learn` (`updates_per_env_step` fused gradient steps), the same
 functions the MJX trainer scans over. The run state is the same `TrainingCarry`, with no env state
 in it: the gymnasium envs live on the host, so a resumed run restores the learner, buffer, key and counters
@@ -11,12 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdac_jax.evaluation import episode_metrics
-from kdac_jax.host_envs import HostVectorEnv
-from kdac_jax.learner import make_learner
-from kdac_jax.replay_buffer import Transition
 from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace,
                             make_agent, member_hyperparams)
+from kdac_jax.algorithms import make_learner
+from kdac_jax.evaluation import episode_metrics
+from kdac_jax.host_envs import HostVectorEnv
+from kdac_jax.replay_buffer import Transition
 
 EVAL_SEED_OFFSET = 10_000  # evaluation envs draw their resets apart from the training envs'
 
@@ -41,11 +41,11 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     act = jax.jit(counted("act", agent.act))
     learn = jax.jit(counted("train_chunk", lambda carry, key: agent.learn(carry, key, hparams)),
                     donate_argnums=0)
-    summarize = jax.jit(chunk_metrics)
+    summarize = jax.jit(lambda carry, per_step: chunk_metrics(learner, carry, per_step))
 
-    def act_and_score(actor_params, critic_params, obs, num_clipped):
-        action = learner.policy(actor_params, obs)
-        return action, learner.q_clip(critic_params, obs, action, num_clipped)
+    def act_and_score(train_state, env_steps, obs):
+        action = learner.policy(train_state.actor_params, obs)
+        return action, learner.value(train_state, obs, action, env_steps, hparams)
 
     act_and_score = jax.jit(counted("evaluate", act_and_score))
 
@@ -94,16 +94,13 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
 
     def evaluate(carry: TrainingCarry, key):
         """`eval_episodes` deterministic episodes in parallel, scored as the MJX evaluator does."""
-        ts = carry.train_state
-        num_clipped = agent.clipped_at(carry.env_steps, hparams)
         obs = eval_venv.reset(int(jax.random.randint(key, (), 0, 2**31 - 1)))
         shape = (config.episode_length, config.eval_episodes)
         rewards, alive_steps, q = np.zeros(shape), np.zeros(shape), np.zeros(shape)
         alive = np.ones(config.eval_episodes)
         terminated = np.zeros(config.eval_episodes)
         for t in range(config.episode_length):
-            action, q_t = jax.device_get(act_and_score(ts.actor_params, ts.critic_params, obs,
-                                                       num_clipped))
+            action, q_t = jax.device_get(act_and_score(carry.train_state, carry.env_steps, obs))
             transition, done, term, _ = eval_venv.step(action)
             rewards[t], alive_steps[t], q[t] = transition.reward, alive, q_t
             terminated = np.where(alive > 0, term.astype(float), terminated)

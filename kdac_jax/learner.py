@@ -1,192 +1,97 @@
-"""One KDAC gradient step (Algorithm 1, update phase): critic (eq. 28) -> actor (eq. 29) -> Polyak.
+"""What every algorithm's learner offers the trainers (`kdac_jax.algorithms` picks one by name), and
+the pieces the actor-critic learners share: the deterministic actor, acting with it, Adam, Polyak.
 
-Gradient flow: the critic loss differentiates only the current critic psi (the target uses psi- and
-phi- under stop_gradient); the actor loss differentiates only the actor phi through the updated critic.
+A learner owns its state (a `flax.struct` dataclass with an `actor_params` field, the parameters of
+its deterministic policy), its hyperparameters (those a sweep may vary arrive traced, one agent's
+values in `hparams`), its metrics, how it acts while collecting experience, its deterministic policy
+for evaluation, and its value estimate for the overestimation measurement.
 """
 
 import dataclasses
 from typing import Callable
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
-from kdac_jax import cuda_sort, fused_target, losses
-from kdac_jax.networks import init_params, make_networks
-from kdac_jax.replay_buffer import Transition
+from kdac_jax.networks import Actor
 
 SATURATED = 0.99
 """|action| above which an action component counts as saturated (logged as action_saturation)."""
 
 
-@struct.dataclass
-class TrainState:
-    actor_params: dict
-    critic_params: dict
-    target_actor_params: dict
-    target_critic_params: dict
-    actor_opt_state: optax.OptState
-    critic_opt_state: optax.OptState
-    grad_steps: jax.Array
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A deterministic policy network: `init(key, obs_size) -> params`, `apply(params, obs) ->
+    action` in [-1, 1]; `module` is its Flax module."""
+
+    module: nn.Module
+    init: Callable
+    apply: Callable
 
 
 @dataclasses.dataclass(frozen=True)
 class Learner:
-    """The pure functions of the learner; `update` is what the trainer scans over."""
+    """The pure functions of one algorithm, as the trainers use them.
+
+    - `init(key) -> state`;
+    - `update(state, batch, key, env_steps, hparams) -> (state, metrics)`: one gradient step
+      (the trainers scan over it); `env_steps` is the run's step count (for schedules), `hparams`
+      one agent's traced hyperparameters, a dict of float32 scalars named in `config.ALGORITHMS`;
+    - `act(state, obs, key) -> action`: the action that collects experience (with its exploration);
+    - `policy(actor_params, obs) -> action`: the deterministic policy (evaluation, notebooks);
+    - `value(state, obs, action, env_steps, hparams) -> [B]`: the learner's own estimate of
+      Q(s, a), what the evaluation compares with the discounted returns obtained (eval/q_bias);
+    - `finite_parts(state, metrics) -> {"critic": tree, "actor": tree}`: what must stay finite;
+    - `last_metrics`: names in `update`'s metrics logged as a chunk's last value, not its mean.
+    """
 
     init: Callable
     update: Callable
-    bellman_target: Callable
-    critic_loss: Callable
-    actor_loss: Callable
+    act: Callable
     policy: Callable
-    q_clip: Callable
+    value: Callable
+    finite_parts: Callable
+    last_metrics: tuple[str, ...]
     obs_size: int
     action_size: int
 
 
-def sample_mc_actions(key, action, num_samples, mean, std, clip):
-    """Monte-Carlo action set of eq. 26: [B, A] -> [B, n, A], a^j = a + eps^j, eps^j ~ N(mean, std^2)."""
-    noise = mean + std * jax.random.normal(key, (action.shape[0], num_samples, action.shape[-1]))
-    samples = action[:, None, :] + noise
-    return jnp.clip(samples, -1.0, 1.0) if clip else samples
+def deterministic_policy(config, action_size: int) -> Policy:
+    """The MLP actor with tanh output of KDAC, DDPG and TD3, sized from the config."""
+    actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
+    return Policy(module=actor, init=lambda key, obs_size: actor.init(key, jnp.zeros((1, obs_size))),
+                  apply=actor.apply)
 
 
-def quantile_sort(config):
-    """The sort every loss uses: none for the monotone head (ascending by construction), the CUDA
-    kernel for sort_kernel=cuda (checked and built here, before anything is compiled), else jnp's."""
-    if config.monotone_head:
-        return losses.presorted
-    if config.sort_kernel == "cuda":
-        cuda_sort.ensure_available()
-        return cuda_sort.cuda_sort
-    return losses.sort_quantiles
+def deterministic_act(config, policy: Policy) -> Callable:
+    """Acting with a deterministic actor: the target actor pi(s; phi-) (`act_with=target`, the
+    paper's Algorithm 1) or the online one pi(s; phi), plus N(0, explore_noise^2) noise, clipped
+    to the action bounds."""
+
+    def act(state, obs, key):
+        params = state.target_actor_params if config.act_with == "target" else state.actor_params
+        action = policy.apply(params, obs)
+        if config.explore_noise > 0:
+            noise = config.explore_noise * jax.random.normal(key, action.shape)
+            action = jnp.clip(action + noise, -1.0, 1.0)
+        return action
+
+    return act
 
 
-def kl_target_from_pass(config, sort):
-    """Eq. 25 from the target critic's one pass over both states ([2B, 1 + n, N]: rows [0, B) at s,
-    [B, 2B) at s'), reward, discount and eta -> [B, N]: for target_kernel=cuda the per-state terms
-    come from the fused CUDA kernel in one call (checked and built here, before anything is
-    compiled), else from XLA's sort and reductions, one call per state (losses.kl_regularized_target).
-    target_kernel=auto takes the kernel where it can run (`fused_target.resolve`)."""
-    if fused_target.resolve(config) != "cuda":
-        return lambda q, reward, discount, eta: losses.kl_regularized_target(
-            *jnp.split(q, 2), reward, discount, eta, sort)
-    fused_target.ensure_available()
-
-    def fused(q, reward, discount, eta):
-        anchor, boltzmann = fused_target.sorted_anchor_and_boltzmann(q, eta)
-        (anchor_s, _), (b_s, b_next) = jnp.split(anchor, 2), jnp.split(boltzmann, 2)
-        return losses.kl_target_from_terms(anchor_s, b_s, b_next, reward, discount)
-
-    return fused
+def adam_step(optimizer, grads, opt_state, params):
+    """One optimiser step: (new params, new optimiser state)."""
+    updates, opt_state = optimizer.update(grads, opt_state)
+    return optax.apply_updates(params, updates), opt_state
 
 
-def make_learner(config, obs_size: int, action_size: int) -> Learner:
-    actor, critic = make_networks(config, action_size)
-    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
-    sort = quantile_sort(config)
-    kl_target = kl_target_from_pass(config, sort) if config.kl_regularization else None
+def polyak(config, params, target_params):
+    """theta- <- xi theta + (1 - xi) theta-, xi = `target_smoothing`."""
+    return optax.incremental_update(params, target_params, config.target_smoothing)
 
-    def critic_at_samples(params, obs, actions):
-        """Critic at one state per row and n actions per row, computed in the dtype of `params`:
-        obs [R, O], actions [R, n, A] -> [R, n, N] float32. The state broadcasts against the
-        actions (networks.QuantileCritic), so the output comes out in this layout, untransposed."""
-        dtype = jax.tree.leaves(params)[0].dtype
-        q = critic.apply(params, obs[:, None].astype(dtype), actions.astype(dtype))
-        return q.astype(jnp.float32)
 
-    def bellman_target(target_actor_params, target_critic_params, batch: Transition, key,
-                       eta=config.eta):
-        discount = config.discount * (1.0 - batch.terminated)
-        next_action = actor.apply(target_actor_params, batch.next_obs)
-        if not config.kl_regularization:
-            q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
-            return losses.distributional_td_target(q_next, batch.reward, discount, sort)
-        params = jax.tree.map(lambda x: x.astype(config.target_dtype), target_critic_params)
-        key_s, key_next = jax.random.split(key)
-        mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
-                  std=config.mc_noise_std, clip=config.mc_clip_actions)
-        # One target-critic pass for both states: rows [0, B) hold s with a and the n actions
-        # sampled around a, rows [B, 2B) hold s' with a' and the n actions sampled around a'.
-        # Column 0 of the s' rows is not in eq. 25; it costs 1 / (2n + 2) more rows and lets one
-        # pass serve both states (docs/BENCHMARKS.md).
-        anchors = lambda a, k: jnp.concatenate([a[:, None], sample_mc_actions(k, a, **mc)], axis=1)
-        with jax.named_scope("target_critic_pass"):
-            q = critic_at_samples(params, jnp.concatenate([batch.obs, batch.next_obs]),
-                                  jnp.concatenate([anchors(batch.action, key_s),
-                                                   anchors(next_action, key_next)]))
-        with jax.named_scope("target_sort_boltzmann"):
-            return kl_target(q, batch.reward, discount, eta)
-
-    def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped,
-                    eta=config.eta):
-        with jax.named_scope("bellman_target"):
-            target = jax.lax.stop_gradient(
-                bellman_target(target_actor_params, target_critic_params, batch, key, eta))
-        with jax.named_scope("online_critic"):
-            quantiles = critic.apply(critic_params, batch.obs, batch.action)
-        with jax.named_scope("quantile_loss"):
-            loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped,
-                                                        config.huber_kappa, sort)
-        return loss, {"target_mean": jnp.mean(target)}
-
-    def q_clip(critic_params, obs, action, num_clipped):
-        """The critic's clipped value estimate Q_clip(s, a), eqs. 22 and 24: [B]."""
-        return losses.clipped_mean(critic.apply(critic_params, obs, action), num_clipped, sort)
-
-    def actor_loss(actor_params, critic_params, obs, num_clipped):
-        action = actor.apply(actor_params, obs)
-        q = q_clip(critic_params, obs, action, num_clipped)
-        # the share of action components pinned at a bound, where tanh passes almost no gradient
-        saturated = jnp.mean((jnp.abs(action) > SATURATED).astype(jnp.float32))
-        return -jnp.mean(q), {"q_clip": jnp.mean(q), "action_saturation": saturated}
-
-    def init(key) -> TrainState:
-        actor_params, critic_params = init_params(actor, critic, key, obs_size, action_size)
-        return TrainState(actor_params=actor_params, critic_params=critic_params,
-                          target_actor_params=actor_params, target_critic_params=critic_params,
-                          actor_opt_state=actor_opt.init(actor_params),
-                          critic_opt_state=critic_opt.init(critic_params),
-                          grad_steps=jnp.zeros((), jnp.int32))
-
-    def update(state: TrainState, batch: Transition, key, num_clipped, eta=config.eta):
-        """One gradient step at K = `num_clipped` and temperature `eta` (both may be traced: the
-        agents of a sweep differ in them, `kdac_jax.agent.Hyperparams`)."""
-        # the named scopes label the compiled ops for profiles (bench/profile_update.py)
-        with jax.named_scope("critic_update"):
-            (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-                state.critic_params, state.target_actor_params, state.target_critic_params, batch,
-                key, num_clipped, eta)
-            with jax.named_scope("adam"):
-                c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
-                critic_params = optax.apply_updates(state.critic_params, c_updates)
-
-        with jax.named_scope("actor_update"):
-            (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-                state.actor_params, critic_params, batch.obs, num_clipped)
-            with jax.named_scope("adam"):
-                a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state)
-                actor_params = optax.apply_updates(state.actor_params, a_updates)
-
-        with jax.named_scope("target_update"):
-            xi = config.target_smoothing
-            state = state.replace(
-                actor_params=actor_params, critic_params=critic_params,
-                target_actor_params=optax.incremental_update(actor_params,
-                                                             state.target_actor_params, xi),
-                target_critic_params=optax.incremental_update(critic_params,
-                                                              state.target_critic_params, xi),
-                actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
-                grad_steps=state.grad_steps + 1)
-        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
-        return state, metrics
-
-    def policy(actor_params, obs):
-        """Deterministic action pi(s; params) in [-1, 1]."""
-        return actor.apply(actor_params, obs)
-
-    return Learner(init=init, update=update, bellman_target=bellman_target,
-                   critic_loss=critic_loss, actor_loss=actor_loss, policy=policy,
-                   q_clip=q_clip, obs_size=obs_size, action_size=action_size)
+def action_saturation(action) -> jax.Array:
+    """The share of action components pinned at a bound, where tanh passes almost no gradient."""
+    return jnp.mean((jnp.abs(action) > SATURATED).astype(jnp.float32))

@@ -1,7 +1,7 @@
-"""The fused MJX trainer: env stepping, replay insertion, sampling, updates and the K schedule under
+"""The fused MJX trainer: env stepping, replay insertion, sampling and the learner's updates under
 one `jax.jit` + `lax.scan` per chunk, with the whole run state in one named, donated carry.
 
-training_chunk -> env_step (act with the target actor, store, then `updates_per_env_step` x sgd_step)
+training_chunk -> env_step (the learner acts, store, then `updates_per_env_step` x sgd_step)
 """
 
 import dataclasses
@@ -10,9 +10,9 @@ import jax
 
 from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace, initial_key,
                             make_agent, member_hyperparams)
+from kdac_jax.algorithms import make_learner
 from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_evaluator
-from kdac_jax.learner import make_learner
 from kdac_jax.sharding import carry_shardings, make_mesh, replicated, resolve_num_devices
 
 
@@ -25,8 +25,8 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
       followed by `config.updates_per_env_step` gradient steps; the carry is donated;
       `compile_chunk(carry, num_env_steps=config.chunk_env_steps)` returns the chunk of that many
       vectorised steps compiled ahead of time (a shorter one ends a run, `config.chunk_lengths`);
-    - `evaluate(carry, key) -> metrics`: deterministic episodes with the actor pi(s; phi), and the
-      critic's Q_clip at the visited state-actions against the discounted returns obtained;
+    - `evaluate(carry, key) -> metrics`: deterministic episodes with the learner's policy, and its
+      value estimate (KDAC: Q_clip) at the visited state-actions against the discounted returns;
       `compile_evaluate(carry, key)` returns it compiled ahead of time.
     The `compile_*` functions take concrete or abstract (`jax.ShapeDtypeStruct`) arguments, so they
     can run in threads while the warmup runs (`kdac_jax.runner`).
@@ -35,8 +35,8 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
 
     With M = `config.num_members` > 1 agents (seeds, and the settings of `config.sweep`) each
     function maps over a leading agent axis of the carry, the keys (`initial_key`) and the
-    metrics; agent m trains with its own `Hyperparams` (k_start, k_end, eta), baked into the
-    program as constants along that axis. With several devices the carry is sharded across them
+    metrics; agent m trains with its own traced hyperparameters (`member_hyperparams`; KDAC:
+    k_start, k_end, eta), baked into the program as constants along that axis. With several devices the carry is sharded across them
     (`kdac_jax.sharding`); the functions are the same.
     """
     num_devices = resolve_num_devices(config)
@@ -44,7 +44,7 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     venv = make_vector_env(config)
     eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
     learner = make_learner(config, venv.obs_size, venv.action_size)
-    evaluate_params = make_evaluator(eval_venv, learner.policy, learner.q_clip, config.discount)
+    evaluate_policy = make_evaluator(eval_venv, learner.policy, config.discount)
     agent = make_agent(config, learner, mesh)
     hparams = member_hyperparams(config)
     many = config.num_members > 1
@@ -79,7 +79,7 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     def chunk_of(length: int):
         def agent_chunk(carry: TrainingCarry, hp):
             carry, per_step = jax.lax.scan(lambda c, _: env_step(c, hp), carry, None, length=length)
-            return carry, chunk_metrics(carry, per_step)
+            return carry, chunk_metrics(learner, carry, per_step)
 
         def train_chunk(carry: TrainingCarry):
             on_trace("train_chunk")
@@ -88,8 +88,8 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
 
     def agent_evaluate(carry: TrainingCarry, key, hp):
-        return evaluate_params(carry.train_state.actor_params, carry.train_state.critic_params,
-                               agent.clipped_at(carry.env_steps, hp), key)
+        return evaluate_policy(carry.train_state.actor_params,
+                               lambda obs, action: agent.value(carry, obs, action, hp), key)
 
     def evaluate(carry: TrainingCarry, key):
         on_trace("evaluate")

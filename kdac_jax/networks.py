@@ -91,14 +91,50 @@ class QuantileCritic(nn.Module):
         return monotone_quantiles(raw)
 
 
-def make_networks(config, action_size: int):
-    """Actor and critic modules sized from the config."""
-    return (Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm),
-            QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
-                           config.critic_layer_norm, config.monotone_head))
+class CriticEnsemble(nn.Module):
+    """`num_critics` independent critics of `num_outputs` values each (one Q value for TD3 and SAC,
+    N quantile locations for TQC), stacked on a leading axis: (obs, action) -> [C, ..., outputs].
+    Each member is a `QuantileCritic` with its own initialisation."""
+
+    num_critics: int
+    num_outputs: int
+    hidden: Sequence[int] = (256, 256)
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs, action):
+        stacked = nn.vmap(QuantileCritic, variable_axes={"params": 0}, split_rngs={"params": True},
+                          in_axes=None, out_axes=0, axis_size=self.num_critics)
+        return stacked(self.num_outputs, tuple(self.hidden), self.layer_norm, name="critics")(obs, action)
 
 
-def init_params(actor: Actor, critic: QuantileCritic, key, obs_size: int, action_size: int):
-    actor_key, critic_key = jax.random.split(key)
-    obs, action = jnp.zeros((1, obs_size)), jnp.zeros((1, action_size))
-    return actor.init(actor_key, obs), critic.init(critic_key, obs, action)
+LOG_STD_BOUNDS = (-20.0, 2.0)
+"""Bounds of the Gaussian actor's log standard deviation (those of SAC's reference code)."""
+
+
+class GaussianActor(nn.Module):
+    """SAC's policy: an MLP with ReLU giving the mean and log standard deviation of a Gaussian over
+    pre-tanh actions; `sample_squashed` draws tanh-squashed actions and their log-probabilities."""
+
+    action_size: int
+    hidden: Sequence[int] = (256, 256)
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for i, width in enumerate(self.hidden):
+            x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
+        mean = nn.Dense(self.action_size, name="mean")(x)
+        log_std = jnp.clip(nn.Dense(self.action_size, name="log_std")(x), *LOG_STD_BOUNDS)
+        return mean, log_std
+
+
+def sample_squashed(mean, log_std, key):
+    """a = tanh(u), u ~ N(mean, exp(log_std)^2), and log pi(a) = log N(u) - sum log(1 - tanh(u)^2)
+    (SAC, Haarnoja et al. 2018, appendix C), the correction in the stable form
+    2 (log 2 - u - softplus(-2u)). [..., A] -> ([..., A], [...])."""
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    gaussian = -0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
+    correction = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.tanh(u), jnp.sum(gaussian - correction, axis=-1)

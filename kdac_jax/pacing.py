@@ -71,10 +71,10 @@ def pieces(length: int, piece: int) -> list[int]:
     return [piece] * whole + ([rest] if rest else [])
 
 
-def merge_pieces(parts: list[tuple[int, dict]]) -> dict:
+def merge_pieces(parts: list[tuple[int, dict]], last_metrics: tuple[str, ...]) -> dict:
     """The metrics of one chunk from those of its consecutive pieces, given as (vectorised steps,
     metrics as `agent.chunk_metrics` returns them, on the host): means weighted by length, the
-    last K and env step, episodes summed with their returns, finiteness of every piece.
+    last env step and last value of the learner's `last_metrics` (KDAC: K), episodes summed with their returns, finiteness of every piece.
     Arrays keep their leading agent axis where the program has several agents."""
     if len(parts) == 1:
         return parts[0][1]
@@ -85,7 +85,7 @@ def merge_pieces(parts: list[tuple[int, dict]]) -> dict:
     merged = {}
     for key in first:
         values = stack(key)
-        if key in ("env_steps", "training/num_clipped"):
+        if key == "env_steps" or key.removeprefix("training/") in last_metrics:
             merged[key] = parts[-1][1][key]
         elif key.startswith("training/finite_"):
             merged[key] = np.all(values.astype(bool), axis=0)

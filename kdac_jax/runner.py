@@ -19,7 +19,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from kdac_jax import checkpoint, fused_target, pacing
+from kdac_jax import algorithms, checkpoint, pacing
 from kdac_jax import config as config_lib
 from kdac_jax.envs import LOCAL_ENVS, make_vector_env
 from kdac_jax.evaluation import make_action_baseline
@@ -110,11 +110,8 @@ class _Ready:
     earlier: list[dict]
     resumed: bool
     compile_s: float
-
-
-def _target_kernel_note(config) -> str:
-    kernel = "the fused CUDA kernel" if fused_target.resolve(config) == "cuda" else "XLA"
-    return kernel + (" (target_kernel=auto)" if config.target_kernel == "auto" else "")
+    last_metrics: tuple[str, ...]
+    """The learner's metrics logged as a chunk's last value (`learner.Learner.last_metrics`)."""
 
 
 def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
@@ -123,8 +120,8 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)
-    if config.kl_regularization:
-        _say(f"KL target's sorts and softmax: {_target_kernel_note(config)}")
+    for line in algorithms.of(config).start_notes(config):
+        _say(line)
     carry = trainer.init(initial_key(config))
     if resume and checkpoint.latest_step(run_dir) is None:
         resume = False  # stopped before its first checkpoint: the run restarts from scratch
@@ -167,7 +164,7 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     _say(f"compiled in {compile_s:.1f} s")
     return _Ready(carry=carry, chunks=chunks, evaluate=evaluate_compiled.result(), lengths=lengths,
                   piece=piece, seconds_per_step=seconds, earlier=earlier, resumed=resume,
-                  compile_s=compile_s)
+                  compile_s=compile_s, last_metrics=trainer.learner.last_metrics)
 
 
 def _slow_device_line(config, seconds: float, piece: int, steps_left: int) -> str:
@@ -287,7 +284,7 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
                 if stop.signum:
                     break
             length = sum(n for n, _ in parts)
-            metrics = pacing.merge_pieces(parts)
+            metrics = pacing.merge_pieces(parts, ready.last_metrics)
             elapsed = time.time() - t
             before, env_steps = env_steps, int(np.max(metrics.pop("env_steps")))
             _check_finite(metrics, env_steps, saved_at)
@@ -334,18 +331,13 @@ def _try_summary(sinks, records, env_steps, ended: str) -> None:
 
 
 def _warn_about(config) -> None:
-    """What a user should know before a run starts: rounded step counts, a K of 0 by rounding."""
+    """What a user should know before a run starts: rounded step counts, the learner's own
+    warnings (KDAC: a K of 0 by rounding)."""
     if config.end_env_steps != config.total_steps:
         _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
              f"(whole vectorised steps of num_envs={config.num_envs})")
-    for setting in config.sweep_settings():
-        alone = config.setting_config(setting)
-        unclipped = alone.unclipped_from()
-        if unclipped is not None:
-            _say(f"warning: k_end={alone.k_end} with num_quantiles={config.num_quantiles} clips no "
-                 f"quantile (K = floor(k x N) = 0) from {unclipped:.0%} of the run on"
-                 f"{f' (sweep setting {config_lib.setting_label(setting)})' if setting else ''}; "
-                 "at N = 25 the ant preset did not learn where N = 100 did (docs/RESULTS.md)")
+    for line in algorithms.of(config).start_warnings(config):
+        _say(line)
 
 
 def _random_baseline_line(config) -> str:
@@ -434,7 +426,8 @@ class _StopRequests:
 
 
 def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:
-    bad = [part for part in ("critic", "actor") if not np.all(metrics.pop(f"training/finite_{part}"))]
+    flags = [key for key in metrics if key.startswith("training/finite_")]
+    bad = [key.removeprefix("training/finite_") for key in flags if not np.all(metrics.pop(key))]
     if bad:
         raise NonFiniteError(f"non-finite {' and '.join(bad)} loss or parameters in the chunk ending "
                              f"at env step {env_steps}; stopped without saving ({_kept(last_good)})")

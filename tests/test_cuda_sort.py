@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import cuda_ffi, cuda_sort, learner, losses
+from kdac_jax import cuda_ffi, cuda_sort, kdac, losses
 from kdac_jax.config import ConfigError, make_config
 
 
@@ -83,9 +83,9 @@ def test_cuda_kernel_refused_without_a_cuda_gpu():
                           "sort_kernel": "cuda"})
     with pytest.raises(ConfigError, match=r"sort_kernel='cuda' is invalid here: .*backend is cpu; "
                                           r"use sort_kernel='xla'"):
-        learner.make_learner(config, 3, 1)
-    free = learner.make_learner(dataclasses.replace(config, sort_kernel="xla"), 3, 1)
-    assert learner.quantile_sort(dataclasses.replace(config, sort_kernel="xla")) is losses.sort_quantiles
+        kdac.make_kdac(config, 3, 1)
+    free = kdac.make_learner(dataclasses.replace(config, sort_kernel="xla"), 3, 1)
+    assert kdac.quantile_sort(dataclasses.replace(config, sort_kernel="xla")) is losses.sort_quantiles
     assert free.obs_size == 3
 
 

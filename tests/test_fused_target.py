@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import cuda_ffi, fused_target, learner, losses
+from kdac_jax import cuda_ffi, fused_target, kdac, losses
 from kdac_jax.config import ConfigError, make_config
 
 from conftest import np_boltzmann
@@ -78,8 +78,8 @@ def test_kernel_refused_without_a_cuda_gpu():
                           "target_kernel": "cuda"})
     with pytest.raises(ConfigError, match=r"target_kernel='cuda' is invalid here: .*backend is cpu; "
                                           r"use target_kernel='xla'"):
-        learner.make_learner(config, 3, 1)
-    assert learner.make_learner(dataclasses.replace(config, target_kernel="xla"), 3, 1).obs_size == 3
+        kdac.make_kdac(config, 3, 1)
+    assert kdac.make_learner(dataclasses.replace(config, target_kernel="xla"), 3, 1).obs_size == 3
 
 
 def test_kernel_refused_across_devices(monkeypatch):
@@ -149,11 +149,11 @@ def test_update_with_the_kernel_equals_the_xla_update():
                        next_obs=jax.random.normal(batch_key[3], (64, 27)), terminated=jnp.zeros(64))
     targets = []
     for cfg in (config, fused):
-        lrn = learner.make_learner(cfg, 27, 8)
+        lrn = kdac.make_kdac(cfg, 27, 8)
         state = lrn.init(jax.random.PRNGKey(1))
         targets.append(jax.jit(lrn.bellman_target)(state.target_actor_params,
                                                     state.target_critic_params, batch,
-                                                    jax.random.PRNGKey(2)))
+                                                    jax.random.PRNGKey(2), cfg.eta))
     np.testing.assert_allclose(targets[1], targets[0], rtol=1e-6, atol=1e-6)
 
 

@@ -9,8 +9,7 @@ import optax
 import pytest
 
 from kdac_jax import losses
-from kdac_jax.learner import make_learner, sample_mc_actions
-from kdac_jax.networks import make_networks
+from kdac_jax.kdac import make_kdac as make_learner, sample_mc_actions
 from kdac_jax.replay_buffer import Transition
 
 from conftest import np_target, tiny_config
@@ -58,9 +57,10 @@ def test_mc_actions_shape_noise_and_clip():
 def test_bellman_target_equals_per_sample_loop(setup):
     """The vmapped Monte-Carlo target equals eq. 25 built from one critic call per sampled action."""
     config, learner, state, batch = setup
-    actor, critic = make_networks(config, ACT)
+    actor, critic = learner.policy.module, learner.critic
     key = jax.random.PRNGKey(3)
-    got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key)
+    got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key,
+                                 config.eta)
 
     key_s, key_next = jax.random.split(key)
     mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean, std=config.mc_noise_std,
@@ -80,9 +80,9 @@ def test_bellman_target_equals_per_sample_loop(setup):
 def test_no_kl_ablation_target(setup):
     config, _, state, batch = setup
     learner = make_learner(dataclasses.replace(config, kl_regularization=False), OBS, ACT)
-    actor, critic = make_networks(config, ACT)
+    actor, critic = learner.policy.module, learner.critic
     got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch,
-                                 jax.random.PRNGKey(0))
+                                 jax.random.PRNGKey(0), config.eta)
     q_next = critic.apply(state.target_critic_params, batch.next_obs,
                           actor.apply(state.target_actor_params, batch.next_obs))
     want = losses.distributional_td_target(q_next, batch.reward,
@@ -91,9 +91,9 @@ def test_no_kl_ablation_target(setup):
 
 
 def test_critic_gradient_only_through_current_critic(setup):
-    _, learner, state, batch = setup
+    config, learner, state, batch = setup
     grads = jax.grad(lambda c, ta, tc: learner.critic_loss(c, ta, tc, batch, jax.random.PRNGKey(0),
-                                                           1)[0], argnums=(0, 1, 2))(
+                                                           1, config.eta)[0], argnums=(0, 1, 2))(
         state.critic_params, state.target_actor_params, state.target_critic_params)
     g_critic, g_target_actor, g_target_critic = grads
     assert tree_all(lambda g: jnp.all(g == 0), g_target_actor)
@@ -110,9 +110,10 @@ def test_actor_gradient_only_through_actor(setup):
     # The update leaves the critic exactly where the critic step alone puts it: the actor loss
     # never moves psi, and the actor step uses the already updated critic.
     key = jax.random.PRNGKey(5)
-    new_state, _ = jax.jit(learner.update)(state, batch, key, 1)
+    new_state, _ = jax.jit(learner.step)(state, batch, key, 1, config.eta)
     c_grads = jax.grad(lambda c: learner.critic_loss(c, state.target_actor_params,
-                                                     state.target_critic_params, batch, key, 1)[0])(
+                                                     state.target_critic_params, batch, key, 1,
+                                                     config.eta)[0])(
         state.critic_params)
     c_updates, _ = optax.adam(config.critic_lr).update(c_grads, state.critic_opt_state)
     critic_params = optax.apply_updates(state.critic_params, c_updates)
@@ -137,11 +138,11 @@ def test_update_decreases_critic_loss_on_fixed_batch(setup, head):
     config, _, _, batch = setup
     learner = make_learner(dataclasses.replace(config, critic_lr=1e-3, quantile_head=head), OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
-    update = jax.jit(learner.update)
+    update = jax.jit(learner.step)
     key = jax.random.PRNGKey(7)
     first = None
     for _ in range(100):
-        state, metrics = update(state, batch, key, 1)
+        state, metrics = update(state, batch, key, 1, config.eta)
         first = float(metrics["critic_loss"]) if first is None else first
     assert float(metrics["critic_loss"]) < 0.5 * first
     assert np.isfinite(float(metrics["actor_loss"]))
@@ -153,7 +154,7 @@ def test_update_serves_changing_k_without_retrace(setup):
 
     def counted(state, batch, key, k):
         traces.append(1)
-        return learner.update(state, batch, key, k)
+        return learner.step(state, batch, key, k, 1.0)
 
     update = jax.jit(counted)
     for k in range(0, 8):
@@ -170,7 +171,7 @@ def test_bfloat16_target_pass_is_close_to_float32(setup):
     for dtype in ("float32", "bfloat16"):
         learner = make_learner(dataclasses.replace(config, target_dtype=dtype), OBS, ACT)
         targets[dtype] = learner.bellman_target(state.target_actor_params,
-                                                state.target_critic_params, batch, key)
+                                                state.target_critic_params, batch, key, config.eta)
     assert targets["bfloat16"].dtype == jnp.float32
     error = jnp.linalg.norm(targets["bfloat16"] - targets["float32"]) / jnp.linalg.norm(
         targets["float32"])
@@ -193,7 +194,7 @@ def test_monotone_head_skips_every_sort_and_matches_the_sorting_equations(monoto
     """With quantile_head=monotone the update holds no sort, and its target, loss and Q_clip are those
     the sorting equations give on the same critic outputs."""
     config, learner, state, batch = monotone_setup
-    actor, critic = make_networks(config, ACT)
+    actor, critic = learner.policy.module, learner.critic
     key, k = jax.random.PRNGKey(3), 2
     # the target against the per-sample reference, which sorts
     key_s, key_next = jax.random.split(key)
@@ -208,17 +209,18 @@ def test_monotone_head_skips_every_sort_and_matches_the_sorting_equations(monoto
                      np.stack([q(batch.next_obs, a_next_mc[:, j]) for j in range(config.mc_samples)], 1),
                      np.asarray(batch.reward), config.discount * (1 - np.asarray(batch.terminated)),
                      config.eta)
-    target = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key)
+    target = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key,
+                                 config.eta)
     np.testing.assert_allclose(target, want, rtol=1e-4, atol=1e-5)
     # the loss and Q_clip equal the sorting versions exactly: the outputs come ascending
     quantiles = critic.apply(state.critic_params, batch.obs, batch.action)
     loss, _ = learner.critic_loss(state.critic_params, state.target_actor_params,
-                                  state.target_critic_params, batch, key, k)
+                                  state.target_critic_params, batch, key, k, config.eta)
     np.testing.assert_array_equal(loss, losses.clipped_quantile_huber_loss(quantiles, target, k))
     np.testing.assert_array_equal(learner.q_clip(state.critic_params, batch.obs, batch.action, k),
                                   losses.clipped_mean(quantiles, k))
     # no sort left in the compiled update; the free head's update has them
-    jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.update)(st, batch, key, k))
+    jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.step)(st, batch, key, k, config.eta))
     assert "sort" not in jaxpr(learner, state)
     free = make_learner(dataclasses.replace(config, quantile_head="free"), OBS, ACT)
     assert "sort" in jaxpr(free, free.init(jax.random.PRNGKey(0)))

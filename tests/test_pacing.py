@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import checkpoint, learner as learner_lib, pacing, runner
+from kdac_jax import checkpoint, kdac, pacing, runner
 from kdac_jax.config import make_config
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.replay_buffer import Transition
@@ -29,12 +29,12 @@ from conftest import tiny_config
 def test_update_flops_is_close_to_the_compilers_count(overrides):
     config = make_config({"env": "ant", **overrides})
     obs_size, action_size, batch = 27, 8, config.batch_size
-    learner = learner_lib.make_learner(config, obs_size, action_size)
+    learner = kdac.make_kdac(config, obs_size, action_size)
     state = learner.init(initial_key(config))
     zeros = lambda *shape: jnp.zeros(shape)
     sample = Transition(obs=zeros(batch, obs_size), action=zeros(batch, action_size),
                         reward=zeros(batch), next_obs=zeros(batch, obs_size), terminated=zeros(batch))
-    lowered = jax.jit(lambda s, b, k: learner.update(s, b, k, 3)).lower(state, sample, jax.random.PRNGKey(1))
+    lowered = jax.jit(lambda s, b, k: learner.step(s, b, k, 3, config.eta)).lower(state, sample, jax.random.PRNGKey(1))
     analysis = lowered.cost_analysis()
     counted = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
     assert 0.8 < pacing.update_flops(config, obs_size, action_size) / counted < 1.25
@@ -60,7 +60,7 @@ def test_merge_pieces_weights_means_and_pools_episodes():
              (3, {"training/critic_loss": np.float32(5.0), "training/episodes": 2.0,
                   "training/episode_return": 7.0, "training/num_clipped": 2.0,
                   "training/finite_critic": False, "env_steps": 40})]
-    merged = pacing.merge_pieces(parts)
+    merged = pacing.merge_pieces(parts, last_metrics=("num_clipped",))
     assert merged["training/critic_loss"] == pytest.approx(4.0) and merged["env_steps"] == 40
     assert merged["training/episodes"] == 2 and merged["training/episode_return"] == pytest.approx(7.0)
     assert merged["training/num_clipped"] == 2.0 and not merged["training/finite_critic"]

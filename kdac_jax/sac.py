@@ -1,0 +1,159 @@
+"""SAC, the paper's stochastic-actor baseline (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms
+and Applications", the second version: twin critics, no value network, a learned temperature), and
+the soft actor-critic update that TQC (`kdac_jax.tqc`) shares.
+
+- critic: y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s'), loss
+  sum_i 1/2 mean (Q_i(s, a) - y)^2;
+- actor: a tanh-squashed Gaussian (`networks.GaussianActor`), loss mean(alpha log pi(a|s) -
+  min_i Q_i(s, a)), a ~ pi(.|s) reparameterised, against the critics just updated;
+- temperature: loss -mean(log alpha (log pi(a|s) + H)), target entropy H = -|A|;
+- the target critics are Polyak-averaged after every step; there is no target actor. It acts by
+  sampling pi(.|s) and is evaluated with its mean action tanh(mu(s)).
+Settings shared with KDAC (Table II): networks, learning rates, batch, buffer, tau =
+`target_smoothing`, gamma, warmup. Fields read: those, plus init_alpha and alpha_lr.
+"""
+
+import dataclasses
+from typing import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from kdac_jax.learner import Learner, Policy, action_saturation, adam_step, polyak
+from kdac_jax.networks import CriticEnsemble, GaussianActor, sample_squashed
+from kdac_jax.replay_buffer import Transition
+
+
+@struct.dataclass
+class SoftState:
+    actor_params: dict
+    critic_params: dict
+    target_critic_params: dict
+    log_alpha: jax.Array
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    grad_steps: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SoftCritic:
+    """What distinguishes one soft actor-critic from another (SAC, TQC): the critics and
+    - `target(q_next [C, B, M], log_prob_next [B], alpha, reward [B], discount [B]) -> y`;
+    - `loss(q [C, B, M], y) -> scalar`;
+    - `estimate(q [C, B, M]) -> [B]`: the value the actor ascends (and evaluation reports)."""
+
+    module: nn.Module
+    target: Callable
+    loss: Callable
+    estimate: Callable
+
+
+def soft_td_target(q_next, log_prob_next, alpha, reward, discount):
+    """SAC's y = r + discount (min_i Q'_i(s', a') - alpha log pi(a'|s')): q_next [C, B, 1] -> [B]."""
+    return reward + discount * (jnp.min(q_next[..., 0], axis=0) - alpha * log_prob_next)
+
+
+def twin_soft_critic_loss(q, target):
+    """sum_i 1/2 mean_b (Q_i(s, a) - y)^2: q [C, B, 1], target [B]."""
+    return 0.5 * jnp.sum(jnp.mean((q[..., 0] - target[None]) ** 2, axis=1))
+
+
+def temperature_loss(log_alpha, log_prob, target_entropy):
+    """-mean(log alpha (log pi(a|s) + H)): alpha grows while the entropy is below H."""
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+
+def make_policy(config, action_size: int) -> Policy:
+    """The deterministic policy of a Gaussian actor: its mean action tanh(mu(s))."""
+    actor = GaussianActor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
+    return Policy(module=actor, init=lambda key, obs_size: actor.init(key, jnp.zeros((1, obs_size))),
+                  apply=lambda params, obs: jnp.tanh(actor.apply(params, obs)[0]))
+
+
+def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCritic) -> Learner:
+    """The soft actor-critic `Learner` around `soft`'s critics, target and loss."""
+    policy = make_policy(config, action_size)
+    critic = soft.module
+    target_entropy = -float(action_size)
+    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    alpha_opt = optax.adam(config.alpha_lr)
+
+    def sample(actor_params, obs, key):
+        return sample_squashed(*policy.module.apply(actor_params, obs), key)
+
+    def init(key) -> SoftState:
+        actor_key, critic_key = jax.random.split(key)
+        actor_params = policy.init(actor_key, obs_size)
+        critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
+        log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
+        return SoftState(actor_params=actor_params, critic_params=critic_params,
+                         target_critic_params=critic_params, log_alpha=log_alpha,
+                         actor_opt_state=actor_opt.init(actor_params),
+                         critic_opt_state=critic_opt.init(critic_params),
+                         alpha_opt_state=alpha_opt.init(log_alpha),
+                         grad_steps=jnp.zeros((), jnp.int32))
+
+    def critic_loss(critic_params, state: SoftState, batch: Transition, key):
+        next_action, next_log_prob = sample(state.actor_params, batch.next_obs, key)
+        target = jax.lax.stop_gradient(soft.target(
+            critic.apply(state.target_critic_params, batch.next_obs, next_action), next_log_prob,
+            jnp.exp(state.log_alpha), batch.reward, config.discount * (1.0 - batch.terminated)))
+        q = critic.apply(critic_params, batch.obs, batch.action)
+        return soft.loss(q, target), {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
+
+    def actor_loss(actor_params, critic_params, alpha, obs, key):
+        action, log_prob = sample(actor_params, obs, key)
+        q = soft.estimate(critic.apply(critic_params, obs, action))
+        return jnp.mean(alpha * log_prob - q), (log_prob, action)
+
+    def update(state: SoftState, batch: Transition, key, env_steps, hparams):
+        critic_key, actor_key = jax.random.split(key)
+        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic_params, state, batch, critic_key)
+        critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
+                                                    state.critic_params)
+        alpha = jnp.exp(state.log_alpha)
+        (a_loss, (log_prob, action)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.actor_params, critic_params, alpha, batch.obs, actor_key)
+        actor_params, actor_opt_state = adam_step(actor_opt, a_grads, state.actor_opt_state,
+                                                  state.actor_params)
+        alpha_grad = jax.grad(temperature_loss)(state.log_alpha, log_prob, target_entropy)
+        log_alpha, alpha_opt_state = adam_step(alpha_opt, alpha_grad, state.alpha_opt_state,
+                                               state.log_alpha)
+        state = state.replace(
+            actor_params=actor_params, critic_params=critic_params,
+            target_critic_params=polyak(config, critic_params, state.target_critic_params),
+            log_alpha=log_alpha, actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state,
+            grad_steps=state.grad_steps + 1)
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha,
+                   "entropy": -jnp.mean(log_prob), "action_saturation": action_saturation(action),
+                   **c_aux}
+        return state, metrics
+
+    def act(state: SoftState, obs, key):
+        return sample(state.actor_params, obs, key)[0]
+
+    def value(state: SoftState, obs, action, env_steps, hparams):
+        return soft.estimate(critic.apply(state.critic_params, obs, action))
+
+    def finite_parts(state: SoftState, metrics):
+        return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
+                "actor": (metrics["actor_loss"], state.actor_params, state.log_alpha)}
+
+    return Learner(init=init, update=update, act=act, policy=policy.apply, value=value,
+                   finite_parts=finite_parts, last_metrics=(), obs_size=obs_size,
+                   action_size=action_size)
+
+
+def make_learner(config, obs_size: int, action_size: int) -> Learner:
+    """SAC: two critics of one Q value each, the min of the two in the target and the actor loss."""
+    soft = SoftCritic(module=CriticEnsemble(2, 1, tuple(config.critic_hidden),
+                                            config.critic_layer_norm),
+                      target=soft_td_target, loss=twin_soft_critic_loss,
+                      estimate=lambda q: jnp.min(q[..., 0], axis=0))
+    return make_soft_actor_critic(config, obs_size, action_size, soft)

@@ -1,0 +1,135 @@
+"""DDPG and TD3, the paper's deterministic-actor baselines, on the same trainer as KDAC.
+
+- DDPG (Lillicrap et al. 2016, "Continuous control with deep reinforcement learning"): one critic,
+  y = r + gamma (1 - d) Q'(s', pi'(s')), the actor ascends Q(s, pi(s)), both targets Polyak-averaged
+  after every step.
+- TD3 (Fujimoto et al. 2018, "Addressing Function Approximation Error in Actor-Critic Methods"):
+  twin critics and the clipped double-Q target y = r + gamma (1 - d) min_i Q'_i(s', a~'),
+  a~' = clip(pi'(s') + clip(eps, -c, c), -1, 1), eps ~ N(0, sigma^2) (target policy smoothing,
+  `policy_noise`, `noise_clip`); the actor ascends Q_1 and it and the targets step once every
+  `policy_delay` critic steps.
+Settings shared with KDAC (the paper's Table II): networks, learning rates, batch, buffer, tau =
+`target_smoothing`, gamma, warmup; exploration N(0, 0.1) on the online actor (configs/algorithms/).
+Fields read: those, plus policy_noise, noise_clip, policy_delay (TD3).
+"""
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from kdac_jax.learner import (Learner, action_saturation, adam_step, deterministic_act,
+                              deterministic_policy, polyak)
+from kdac_jax.networks import CriticEnsemble
+from kdac_jax.replay_buffer import Transition
+
+
+@struct.dataclass
+class TD3State:
+    actor_params: dict
+    critic_params: dict
+    target_actor_params: dict
+    target_critic_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    grad_steps: jax.Array
+
+
+def clipped_double_q_target(q_next, reward, discount):
+    """y = r + discount * min_i Q'_i(s', a'): q_next [C, B] (C = 1: DDPG's target) -> [B]."""
+    return reward + discount * jnp.min(q_next, axis=0)
+
+
+def twin_critic_loss(q, target):
+    """sum_i mean_b (Q_i(s, a) - y)^2, TD3's critic loss (with C = 1, DDPG's): q [C, B], target [B]."""
+    return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1))
+
+
+def smoothed_action(key, action, noise, noise_clip):
+    """Target policy smoothing: clip(a + clip(eps, -c, c), -1, 1), eps ~ N(0, noise^2)."""
+    eps = jnp.clip(noise * jax.random.normal(key, action.shape), -noise_clip, noise_clip)
+    return jnp.clip(action + eps, -1.0, 1.0)
+
+
+def make_policy(config, action_size: int):
+    return deterministic_policy(config, action_size)
+
+
+def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: bool,
+          policy_delay: int) -> Learner:
+    policy = make_policy(config, action_size)
+    critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm)
+    q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
+    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+
+    def init(key) -> TD3State:
+        actor_key, critic_key = jax.random.split(key)
+        actor_params = policy.init(actor_key, obs_size)
+        critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
+        return TD3State(actor_params=actor_params, critic_params=critic_params,
+                        target_actor_params=actor_params, target_critic_params=critic_params,
+                        actor_opt_state=actor_opt.init(actor_params),
+                        critic_opt_state=critic_opt.init(critic_params),
+                        grad_steps=jnp.zeros((), jnp.int32))
+
+    def critic_loss(critic_params, state: TD3State, batch: Transition, key):
+        next_action = policy.apply(state.target_actor_params, batch.next_obs)
+        if smoothing:
+            next_action = smoothed_action(key, next_action, config.policy_noise, config.noise_clip)
+        target = jax.lax.stop_gradient(clipped_double_q_target(
+            q_values(state.target_critic_params, batch.next_obs, next_action), batch.reward,
+            config.discount * (1.0 - batch.terminated)))
+        q = q_values(critic_params, batch.obs, batch.action)
+        return twin_critic_loss(q, target), {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
+
+    def actor_loss(actor_params, critic_params, obs):
+        action = policy.apply(actor_params, obs)
+        q = q_values(critic_params, obs, action)[0]  # Q_1, as TD3 (and DDPG's only critic)
+        return -jnp.mean(q), {"action_saturation": action_saturation(action)}
+
+    def update(state: TD3State, batch: Transition, key, env_steps, hparams):
+        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic_params, state, batch, key)
+        critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
+                                                    state.critic_params)
+        state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state)
+        # the actor's loss is logged every step; its gradient is taken only on the delayed steps
+        a_loss, a_aux = actor_loss(state.actor_params, critic_params, batch.obs)
+
+        def actor_and_targets(state: TD3State) -> TD3State:
+            a_grads = jax.grad(lambda p: actor_loss(p, state.critic_params, batch.obs)[0])(
+                state.actor_params)
+            actor_params, actor_opt_state = adam_step(actor_opt, a_grads, state.actor_opt_state,
+                                                      state.actor_params)
+            return state.replace(
+                actor_params=actor_params, actor_opt_state=actor_opt_state,
+                target_actor_params=polyak(config, actor_params, state.target_actor_params),
+                target_critic_params=polyak(config, state.critic_params, state.target_critic_params))
+
+        delayed = state.grad_steps % policy_delay == policy_delay - 1
+        state = jax.lax.cond(delayed, actor_and_targets, lambda s: s, state)
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
+        return state.replace(grad_steps=state.grad_steps + 1), metrics
+
+    def value(state: TD3State, obs, action, env_steps, hparams):
+        """Q_1(s, a), the critic the actor ascends."""
+        return q_values(state.critic_params, obs, action)[0]
+
+    def finite_parts(state: TD3State, metrics):
+        return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
+                "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
+
+    return Learner(init=init, update=update, act=deterministic_act(config, policy),
+                   policy=policy.apply, value=value, finite_parts=finite_parts, last_metrics=(),
+                   obs_size=obs_size, action_size=action_size)
+
+
+def make_ddpg_learner(config, obs_size: int, action_size: int) -> Learner:
+    """DDPG: one critic, no target smoothing, the actor and targets step every critic step."""
+    return _make(config, obs_size, action_size, num_critics=1, smoothing=False, policy_delay=1)
+
+
+def make_td3_learner(config, obs_size: int, action_size: int) -> Learner:
+    """TD3: twin critics, target policy smoothing, the actor and targets every policy_delay steps."""
+    return _make(config, obs_size, action_size, num_critics=2, smoothing=True,
+                 policy_delay=config.policy_delay)
