@@ -1,7 +1,10 @@
-"""KDAC training throughput side by side with Brax's own SAC, same env / num_envs / batch / update ratio.
+"""Training throughput of our trainer's algorithms side by side with Brax's own SAC, same env /
+num_envs / batch / update ratio.
 
   python bench/train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --out FILE
-Reports env steps/s and gradient updates/s in steady state (compile excluded, timed separately) and
+  python bench/train_throughput.py --algos kdac,ddpg,td3,sac,tqc,brax_sac --out FILE   # the paper's Fig. 6
+Reports env steps/s and gradient updates/s in steady state (compile excluded, timed separately),
+the time per 1e6 env steps, each one's time as a ratio to KDAC's (where KDAC is among them) and
 peak GPU memory. Brax SAC numbers are its own `training/sps` of an epoch after the compiling one.
 """
 
@@ -16,8 +19,8 @@ from kdac_jax.config import make_config
 from kdac_jax.trainer import initial_key, make_train
 
 
-def kdac(args) -> dict:
-    overrides = dict(env=args.env, num_envs=args.num_envs, total_steps=100_000_000,
+def ours(args, algorithm: str) -> dict:
+    overrides = dict(algorithm=algorithm, env=args.env, num_envs=args.num_envs, total_steps=100_000_000,
                      update_ratio=args.updates_per_env_step / args.num_envs,
                      batch_size=args.batch_size, num_quantiles=args.num_quantiles,
                      mc_samples=args.mc_samples, warmup_steps=args.warmup_steps,
@@ -31,7 +34,7 @@ def kdac(args) -> dict:
     chunk, compile_s = timed_compile(trainer.train_chunk, carry)
     carry, metrics, chunks, run_s = steady_chunks(chunk, carry, args.seconds)
     vec_steps = chunks * config.chunk_env_steps * config.num_members  # of all agents together
-    return {"algo": "kdac", "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,
+    return {"algo": algorithm, "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,
             "agents": config.num_members, "num_seeds": args.num_seeds, "sweep": args.sweep,
             "updates_per_env_step": config.updates_per_env_step, "batch_size": args.batch_size,
             "num_quantiles": args.num_quantiles, "mc_samples": args.mc_samples, "set": args.set,
@@ -85,16 +88,18 @@ def main():
     parser.add_argument("--num_devices", type=int, default=1, help="devices KDAC shards across")
     parser.add_argument("--num_seeds", type=int, default=1, help="KDAC agents vmapped in one program")
     parser.add_argument("--sweep", default="", help="KDAC sweep settings (train.py's --sweep)")
-    parser.add_argument("--algos", default="kdac,brax_sac")
-    add_set_argument(parser, "further KDAC config fields, e.g. quantile_head=monotone")
+    parser.add_argument("--algos", default="kdac,brax_sac",
+                        help="comma-separated: brax_sac and our trainer's algorithms (kdac, ddpg, td3, sac, tqc)")
+    add_set_argument(parser, "further config fields of our trainer, e.g. quantile_head=monotone")
     parser.add_argument("--out", default="bench/results/train_throughput.json")
     args = parser.parse_args()
     rows = []
     for algo in args.algos.split(","):
-        rows.append({"kdac": kdac, "brax_sac": brax_sac}[algo](args))
-        if len(rows) == 2:
-            rows.append({"algo": "ratio_kdac_over_sac",
-                         "env_steps_per_s": rows[0]["env_steps_per_s"] / rows[1]["env_steps_per_s"]})
+        rows.append(brax_sac(args) if algo == "brax_sac" else ours(args, algo))
+        rows[-1]["seconds_per_1e6_env_steps"] = 1e6 / rows[-1]["env_steps_per_s"]
+        kdac = next((r for r in rows if r["algo"] == "kdac"), None)
+        for row in rows if kdac else []:  # as the paper's Fig. 6: each one's time against KDAC's
+            row["time_over_kdac"] = kdac["env_steps_per_s"] / row["env_steps_per_s"]
         write_results(args.out, rows, "train_throughput")  # after each algo: a time limit keeps the first
 
 

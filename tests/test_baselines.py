@@ -1,0 +1,199 @@
+"""The baselines' math against NumPy references written from their papers, on fixed batches: DDPG
+and TD3 (td3.py), SAC (sac.py), TQC (tqc.py); and each learner's one update against those
+references recomputed from its own networks' outputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kdac_jax import algorithms, networks, sac, td3, tqc
+from kdac_jax.config import make_config
+from kdac_jax.replay_buffer import Transition
+
+OBS, ACT, B = 5, 3, 16
+RNG = np.random.default_rng(0)
+
+
+def make_batch(key):
+    k = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k[0], (B, OBS)),
+                      action=jax.random.uniform(k[1], (B, ACT), minval=-1, maxval=1),
+                      reward=jax.random.normal(k[2], (B,)),
+                      next_obs=jax.random.normal(k[3], (B, OBS)),
+                      terminated=(jnp.arange(B) % 4 == 0).astype(jnp.float32))
+
+
+def baseline_config(algorithm, **overrides):
+    return make_config({"env": "point_mass", "algorithm": algorithm, "num_quantiles": 8,
+                        "actor_hidden": (16, 16), "critic_hidden": (16, 16), **overrides})
+
+
+def np_huber_quantile_loss(q, target):
+    """TQC's loss, one term at a time: q [C, B, N], target [B, M]."""
+    num_critics, batch, n = q.shape
+    total, count = 0.0, 0
+    for c in range(num_critics):
+        for b in range(batch):
+            for i in range(n):
+                tau = (2 * i + 1) / (2 * n)
+                for y in target[b]:
+                    u = y - q[c, b, i]
+                    huber = abs(u) - 0.5 if abs(u) > 1 else 0.5 * u * u
+                    total += abs(tau - (1.0 if u < 0 else 0.0)) * huber
+                    count += 1
+    return total / count
+
+
+def test_clipped_double_q_target_and_twin_loss():
+    q_next, q = RNG.normal(size=(2, B)), RNG.normal(size=(2, B))
+    reward, discount = RNG.normal(size=B), 0.99 * (RNG.random(B) > 0.3)
+    want = np.array([reward[b] + discount[b] * min(q_next[0, b], q_next[1, b]) for b in range(B)])
+    got = td3.clipped_double_q_target(jnp.asarray(q_next), jnp.asarray(reward), jnp.asarray(discount))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    loss = sum(np.mean((q[c] - want) ** 2) for c in range(2))
+    np.testing.assert_allclose(td3.twin_critic_loss(jnp.asarray(q), got), loss, rtol=1e-6)
+
+
+def test_target_policy_smoothing_noise_is_clipped_then_the_action():
+    action = jnp.full((4000, ACT), 0.9)
+    smoothed = np.asarray(td3.smoothed_action(jax.random.PRNGKey(0), action, 0.2, 0.5))
+    assert smoothed.max() == 1.0 and smoothed.min() >= 0.9 - 0.5 - 1e-6
+    noise = np.asarray(td3.smoothed_action(jax.random.PRNGKey(0), jnp.zeros((4000, ACT)), 0.2, 0.5))
+    assert np.abs(noise).max() <= 0.5 and 0.17 < noise.std() < 0.2  # N(0, 0.2) clipped at 2.5 sigma
+
+
+def test_squashed_gaussian_log_prob_is_the_change_of_variables():
+    mean, log_std = RNG.normal(size=(64, ACT)), RNG.uniform(-2, 0.5, size=(64, ACT))
+    action, log_prob = networks.sample_squashed(jnp.asarray(mean), jnp.asarray(log_std),
+                                                jax.random.PRNGKey(3))
+    action, log_prob = np.asarray(action, np.float64), np.asarray(log_prob, np.float64)
+    u = np.arctanh(np.clip(action, -1 + 1e-7, 1 - 1e-7))
+    std = np.exp(log_std)
+    gaussian = -0.5 * ((u - mean) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi))
+    want = np.sum(gaussian - np.log(1 - np.tanh(u) ** 2), axis=-1)
+    np.testing.assert_allclose(log_prob, want, rtol=2e-3, atol=2e-3)
+
+
+def test_soft_target_loss_and_temperature():
+    q_next, q = RNG.normal(size=(2, B, 1)), RNG.normal(size=(2, B, 1))
+    log_prob, reward = RNG.normal(size=B), RNG.normal(size=B)
+    discount, alpha = 0.99 * (RNG.random(B) > 0.3), 0.3
+    want = reward + discount * (np.minimum(q_next[0, :, 0], q_next[1, :, 0]) - alpha * log_prob)
+    got = sac.soft_td_target(*map(jnp.asarray, (q_next, log_prob, alpha, reward, discount)))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    loss = 0.5 * sum(np.mean((q[c, :, 0] - want) ** 2) for c in range(2))
+    np.testing.assert_allclose(sac.twin_soft_critic_loss(jnp.asarray(q), got), loss, rtol=1e-5)
+    # d/d log_alpha of -mean(log_alpha (log pi + H)) = -mean(log pi + H): alpha rises when the
+    # entropy -mean(log pi) is below H
+    grad = jax.grad(sac.temperature_loss)(jnp.float32(0.1), jnp.asarray(log_prob), -3.0)
+    np.testing.assert_allclose(grad, -np.mean(log_prob - 3.0), rtol=1e-5)
+
+
+def test_truncated_mixture_target_and_quantile_huber_loss():
+    q_next, q = RNG.normal(size=(3, B, 8)), RNG.normal(size=(3, B, 8))
+    log_prob, reward = RNG.normal(size=B), RNG.normal(size=B)
+    discount, alpha, kept = 0.99 * (RNG.random(B) > 0.3), 0.2, (8 - 2) * 3
+    want = np.stack([reward[b] + discount[b] * (np.sort(q_next[:, b].ravel())[:kept] - alpha * log_prob[b])
+                     for b in range(B)])
+    got = tqc.truncated_mixture_target(*map(jnp.asarray, (q_next, log_prob, alpha, reward, discount)),
+                                       kept)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(tqc.quantile_huber_loss(jnp.asarray(q), got),
+                               np_huber_quantile_loss(q, want), rtol=1e-5)
+
+
+def test_tqc_drops_its_share_of_each_critic():
+    assert tqc.dropped_per_critic(baseline_config("tqc", num_quantiles=200)) == 16
+    assert tqc.dropped_per_critic(baseline_config("tqc", num_quantiles=25)) == 2
+
+
+def first_update(algorithm, **overrides):
+    config = baseline_config(algorithm, **overrides)
+    learner = algorithms.make_learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    # targets unlike the online networks, as after some training
+    state = state.replace(target_critic_params=jax.tree.map(lambda x: 0.9 * x, state.critic_params))
+    if hasattr(state, "target_actor_params"):
+        state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
+    batch, key = make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
+    new_state, metrics = jax.jit(learner.update)(state, batch, key, jnp.int32(0), {})
+    return config, learner, state, batch, key, new_state, metrics
+
+
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3"])
+def test_deterministic_baselines_critic_loss_from_their_networks(algorithm):
+    config, _, state, batch, key, _, metrics = first_update(algorithm)
+    num_critics = 1 if algorithm == "ddpg" else 2
+    actor = networks.Actor(ACT, config.actor_hidden)
+    critic = networks.CriticEnsemble(num_critics, 1, config.critic_hidden)
+    next_action = np.asarray(actor.apply(state.target_actor_params, batch.next_obs))
+    if algorithm == "td3":  # the same noise the learner draws from its key
+        eps = np.clip(0.2 * np.asarray(jax.random.normal(key, next_action.shape)), -0.5, 0.5)
+        next_action = np.clip(next_action + eps, -1, 1)
+    q_next = np.asarray(critic.apply(state.target_critic_params, batch.next_obs, next_action))[..., 0]
+    discount = 0.99 * (1 - np.asarray(batch.terminated))
+    y = np.asarray(batch.reward) + discount * q_next.min(axis=0)
+    q = np.asarray(critic.apply(state.critic_params, batch.obs, batch.action))[..., 0]
+    np.testing.assert_allclose(metrics["critic_loss"], np.sum(np.mean((q - y) ** 2, axis=1)),
+                               rtol=1e-5)
+
+
+def test_td3_steps_the_actor_and_targets_every_second_step_and_ddpg_every_step():
+    for algorithm, moves in (("td3", [False, True, False, True]), ("ddpg", [True] * 4)):
+        config = baseline_config(algorithm)
+        learner = algorithms.make_learner(config, OBS, ACT)
+        state, update = learner.init(jax.random.PRNGKey(0)), jax.jit(learner.update)
+        for step, expected in enumerate(moves):
+            new, _ = update(state, make_batch(jax.random.PRNGKey(step)), jax.random.PRNGKey(9),
+                            jnp.int32(0), {})
+            changed = lambda a, b: any(bool(jnp.any(x != y)) for x, y in
+                                       zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+            assert changed(new.critic_params, state.critic_params)
+            assert changed(new.actor_params, state.actor_params) == expected, (algorithm, step)
+            assert changed(new.target_critic_params, state.target_critic_params) == expected
+            state = new
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "tqc"])
+def test_soft_baselines_critic_loss_from_their_networks(algorithm):
+    config, _, state, batch, key, new_state, metrics = first_update(algorithm, num_critics=3)
+    num_critics, outputs = (2, 1) if algorithm == "sac" else (3, 8)
+    actor = networks.GaussianActor(ACT, config.actor_hidden)
+    critic = networks.CriticEnsemble(num_critics, outputs, config.critic_hidden)
+    critic_key, _ = jax.random.split(key)
+    next_action, log_prob = networks.sample_squashed(*actor.apply(state.actor_params, batch.next_obs),
+                                                     critic_key)
+    q_next = np.asarray(critic.apply(state.target_critic_params, batch.next_obs, next_action))
+    log_prob, alpha = np.asarray(log_prob), config.init_alpha
+    discount = 0.99 * (1 - np.asarray(batch.terminated))
+    reward = np.asarray(batch.reward)
+    q = np.asarray(critic.apply(state.critic_params, batch.obs, batch.action))
+    if algorithm == "sac":
+        y = reward + discount * (q_next[..., 0].min(axis=0) - alpha * log_prob)
+        want = 0.5 * np.sum(np.mean((q[..., 0] - y) ** 2, axis=1))
+    else:
+        kept = (8 - 1) * 3  # round(0.08 x 8) = 1 dropped per critic
+        y = np.stack([reward[b] + discount[b] * (np.sort(q_next[:, b].ravel())[:kept] - alpha * log_prob[b])
+                      for b in range(B)])
+        want = np_huber_quantile_loss(q, y)
+    np.testing.assert_allclose(metrics["critic_loss"], want, rtol=1e-4)
+    assert float(metrics["alpha"]) == pytest.approx(alpha)
+    # the temperature steps along -mean(log pi + H): up while the entropy is below -|A|
+    entropy = float(metrics["entropy"])
+    assert (float(new_state.log_alpha) > 0) == (entropy < -ACT)
+
+
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac", "tqc"])
+def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
+    config = baseline_config(algorithm)
+    learner = algorithms.make_learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    obs = make_batch(jax.random.PRNGKey(1)).obs
+    first, second = learner.policy(state.actor_params, obs), learner.policy(state.actor_params, obs)
+    np.testing.assert_array_equal(first, second)
+    assert first.shape == (B, ACT) and float(jnp.max(jnp.abs(first))) <= 1.0
+    acted = [learner.act(state, obs, jax.random.PRNGKey(k)) for k in (1, 2)]
+    assert float(jnp.max(jnp.abs(acted[0]))) <= 1.0
+    assert bool(jnp.any(acted[0] != acted[1]))  # exploration: noise or sampling
+    assert learner.value(state, obs, first, jnp.int32(0), {}).shape == (B,)
