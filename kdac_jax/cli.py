@@ -13,11 +13,12 @@ EXIT_INTERRUPTED = 130
 
 
 # --help groups: (title, first field of the group); fields follow KDACConfig's order
-HELP_GROUPS = (("environment", "env"), ("devices and seeds", "num_devices"),
+HELP_GROUPS = (("algorithm and environment", "algorithm"), ("devices and seeds", "num_devices"),
                ("networks", "actor_hidden"), ("optimisation and replay", "actor_lr"),
                ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
+               ("baselines: TD3, SAC, TQC (paper Section IV)", "policy_noise"),
                ("logging, evaluation, checkpoints", "log_every"))
-CHOICES = {"backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
+CHOICES = {"algorithm": "{" + ",".join(config_lib.ALGORITHMS) + "}", "backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
            "sort_kernel": "{xla,cuda}", "target_kernel": "{auto,xla,cuda}", "quantile_head": "{free,monotone}",
            "act_with": "{target,online}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 

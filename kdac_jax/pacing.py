@@ -15,6 +15,8 @@ import os
 
 import numpy as np
 
+from kdac_jax import algorithms
+
 STOP_WITHIN_S = 30.0
 """A stop (SIGINT, SIGTERM, SIGHUP) waits at most about this long for the piece in flight."""
 
@@ -26,24 +28,10 @@ step of 64 updates, in the slower of two measured runs (the other: 30.5 s; docs/
 update-only scans run 1.8-2.4x that rate (the chunk adds the MJX step and the buffer's gathers)."""
 
 
-def _mlp_flops(rows: int, sizes) -> int:
-    """Multiply-adds x 2 of a dense network's forward pass over `rows` rows."""
-    return 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
-
-
 def update_flops(config, obs_size: int, action_size: int) -> float:
-    """Floating-point operations of one gradient step, counting the matrix products (the rest is
-    a small fraction at any size that is slow): the target critic over the 2B(1 + n) rows of the
-    KL target (B(1 + 0) rows without it), the target actor at s and s', the online critic's
-    forward and backward on the batch with the quantile loss's N x N pairs, and the actor's update
-    through the critic (forward and backward of both); a backward pass costs twice its forward."""
-    batch, samples = config.batch_size, config.mc_samples if config.kl_regularization else 0
-    critic = (obs_size + action_size, *config.critic_hidden, config.num_quantiles)
-    actor = (obs_size, *config.actor_hidden, action_size)
-    target_rows = 2 * batch * (1 + samples) if config.kl_regularization else batch
-    pairwise = 20 * batch * config.num_quantiles**2  # eq. 28's N x N Huber terms, forward + backward
-    return (_mlp_flops(target_rows, critic) + _mlp_flops(2 * batch, actor) + pairwise
-            + 3 * _mlp_flops(batch, critic) + 3 * (_mlp_flops(batch, actor) + _mlp_flops(batch, critic)))
+    """Floating-point operations of one gradient step of the run's algorithm, from its matrix
+    products (`algorithms.Algorithm.update_flops`)."""
+    return algorithms.of(config).update_flops(config, obs_size, action_size)
 
 
 def seconds_per_env_step(config, obs_size: int, action_size: int, platform: str) -> float | None:

@@ -364,11 +364,11 @@ def _eval_text(metrics: dict) -> str:
 def _progress_line(name, env_steps, end_steps, metrics, last_eval, steps_per_s, agents: int) -> str:
     """One plain line per chunk: each agent's env steps, the rates of all agents together, the
     ETA (of every agent, as they run side by side)."""
-    eta = (end_steps - env_steps) / steps_per_s if steps_per_s > 0 else float("nan")
+    remaining_s = (end_steps - env_steps) / steps_per_s if steps_per_s > 0 else float("nan")
     over = f" over {agents} agents" if agents > 1 else ""
     return (f"{name}: {env_steps:,}/{end_steps:,} env steps, {metrics['training/sps']:,.0f} steps/s"
             f"{over}, {metrics['training/updates_per_s']:,.0f} updates/s{over}, last eval "
-            f"{last_eval or '-'}, ETA {_duration(eta)}")
+            f"{last_eval or '-'}, ETA {_duration(remaining_s)}")
 
 
 def _duration(seconds: float) -> str:

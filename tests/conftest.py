@@ -26,7 +26,7 @@ def pytest_configure(config):
 SLOW_MODULES = {"test_mjx_smoke", "test_notebooks", "test_faults", "test_run_lifecycle",
                 "test_bad_input_catalogue", "test_gym", "test_sweep", "test_seeds", "test_bench",
                 "test_evaluate", "test_api", "test_checkpoint", "test_sharding", "test_packaging",
-                "test_trainer", "test_wandb", "test_pacing"}
+                "test_trainer", "test_wandb", "test_pacing", "test_baseline_runs"}
 """Modules that train real runs (subprocesses, MJX, notebooks): `pytest -m "not slow"` leaves them out."""
 
 

@@ -32,3 +32,33 @@ def test_imports_only_run_downwards():
               for other in imported_modules(PACKAGE / f"{module}.py")
               if ORDER.index(other) >= ORDER.index(module)]
     assert upward == []
+
+
+KDAC_NAMES = {"num_clipped", "q_clip", "k_start", "k_end", "k_decay", "clipped_at", "eta",
+              "kl_regularization", "target_kernel", "sort_kernel", "mc_samples", "quantile_head",
+              "kdac", "fused_target", "cuda_sort"}
+"""Identifiers of KDAC's own math and settings (its learner module and config hold them)."""
+ALGORITHM_FREE = ["learner", "evaluation", "agent", "host_trainer", "mjx_trainer", "trainer",
+                  "checkpoint", "records", "pacing", "runner", "api", "evaluate", "plots"]
+
+
+def identifiers(path: pathlib.Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Name):
+            names.add(node.id)
+        elif isinstance(node, ast.Attribute):
+            names.add(node.attr)
+        elif isinstance(node, ast.keyword) and node.arg:
+            names.add(node.arg)
+        elif isinstance(node, ast.alias):
+            names.add(node.name.split(".")[-1])
+    return names
+
+
+def test_no_kdac_name_outside_the_kdac_learner():
+    """Everything between the config and the learners uses the `Learner` interface alone, so a
+    baseline trains, resumes, evaluates and plots through the same code (docs/DESIGN.md)."""
+    found = {module: sorted(identifiers(PACKAGE / f"{module}.py") & KDAC_NAMES)
+             for module in ALGORITHM_FREE}
+    assert {m: names for m, names in found.items() if names} == {}

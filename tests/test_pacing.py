@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import checkpoint, kdac, pacing, runner
+from kdac_jax import algorithms, checkpoint, pacing, runner
+from kdac_jax.agent import member_hyperparams
 from kdac_jax.config import make_config
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.replay_buffer import Transition
@@ -25,16 +26,17 @@ from conftest import tiny_config
     {"batch_size": 64, "num_quantiles": 25, "mc_samples": 10, "critic_hidden": (64, 64),
      "actor_hidden": (64, 64)},
     {"kl_regularization": False},
-], ids=["paper", "reduced", "no_kl"])
+    {"algorithm": "ddpg"}, {"algorithm": "td3"}, {"algorithm": "sac"}, {"algorithm": "tqc"},
+], ids=["paper", "reduced", "no_kl", "ddpg", "td3", "sac", "tqc"])
 def test_update_flops_is_close_to_the_compilers_count(overrides):
     config = make_config({"env": "ant", **overrides})
     obs_size, action_size, batch = 27, 8, config.batch_size
-    learner = kdac.make_kdac(config, obs_size, action_size)
+    learner = algorithms.make_learner(config, obs_size, action_size)
     state = learner.init(initial_key(config))
     zeros = lambda *shape: jnp.zeros(shape)
     sample = Transition(obs=zeros(batch, obs_size), action=zeros(batch, action_size),
                         reward=zeros(batch), next_obs=zeros(batch, obs_size), terminated=zeros(batch))
-    lowered = jax.jit(lambda s, b, k: learner.step(s, b, k, 3, config.eta)).lower(state, sample, jax.random.PRNGKey(1))
+    lowered = jax.jit(lambda s, b, k: learner.update(s, b, k, jnp.int32(0), member_hyperparams(config))).lower(state, sample, jax.random.PRNGKey(1))
     analysis = lowered.cost_analysis()
     counted = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
     assert 0.8 < pacing.update_flops(config, obs_size, action_size) / counted < 1.25
