@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -69,7 +70,9 @@ def test_cli_exits_nonzero_on_nan(tmp_path, monkeypatch, capsys):
                        buffer_size=1000), "--output_dir", str(tmp_path)]
     assert cli.main(args) == cli.EXIT_DIVERGED
     err = capsys.readouterr().err
-    assert "error: non-finite critic" in err and "env step 600" in err
+    # the parts named in alphabetical order (the NaN critic makes the actor's loss NaN too)
+    assert re.search(r"error: non-finite (actor and )?critic loss or parameters", err), err
+    assert "env step 600" in err
 
 
 def test_diverging_resume_leaves_the_saved_config_as_it_was(tmp_path, monkeypatch, capsys):
@@ -82,7 +85,8 @@ def test_diverging_resume_leaves_the_saved_config_as_it_was(tmp_path, monkeypatc
     monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(0, "actor"))
     resume = ["--resume", str(tmp_path / "r"), "--total_steps", "1400", "--actor_lr", "1e3"]
     assert cli.main(resume) == cli.EXIT_DIVERGED
-    assert "actor loss or parameters in the chunk ending at env step 1200" in capsys.readouterr().err
+    assert re.search(r"non-finite actor( and critic)? loss or parameters in the chunk ending at "
+                     r"env step 1200", capsys.readouterr().err)
     assert (tmp_path / "r" / "config.yaml").read_bytes() == saved
 
 
