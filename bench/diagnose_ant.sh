@@ -33,8 +33,7 @@ for variant in "$@"; do
     critic_ln) flags=(--critic_layer_norm true) ;;                # LayerNorm in the critic
     ln) flags=(--critic_layer_norm true --actor_layer_norm true) ;;
     actor_lr1e4) flags=(--actor_lr 1e-4) ;;
-    ddpg) flags=(--num_quantiles 1 --k_start 0 --k_end 0 --kl_regularization false
-                 --act_with online --explore_noise 0.1) ;;
+    ddpg|td3|sac|tqc) flags=(--algorithm "$variant") ;;             # the baselines, same trainer
     brax_sac)
       python bench/brax_sac_run.py --env "$env" --seeds "$(seq -s, 0 $((seeds - 1)))" \
         --total_steps "$steps" --num_envs 16 --updates_per_env_step 4 --num_evals $((steps / 20000 + 1)) \
