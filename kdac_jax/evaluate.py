@@ -1,4 +1,4 @@
-"""Score and film a run's checkpoint: deterministic episodes with the online actor, the critic's
+"""Score and film a run's checkpoint: deterministic episodes with the learner's policy, its
 overestimation (Q bias) on them, and a rollout video, as the training run's own evaluation does.
 
   python -m kdac_jax.evaluate RUN_DIR [--episodes N] [--step S] [--video rollout.gif] [--json out.json]

@@ -121,7 +121,8 @@ def episode_metrics(rewards, alive, terminated, q, discount) -> dict:
 
     Args:
       rewards: [T, E]; alive: [T, E] as in `discounted_returns`; terminated: [E] 1.0 where the
-        episode terminated within the T steps; q: [T, E] the critic's Q_clip at each visited (s, a).
+        episode terminated within the T steps; q: [T, E] the learner's value estimate at each
+        visited (s, a).
     """
     # jnp.where, not a product: a NaN or Inf after an episode's end must not reach the metrics
     episode_returns = jnp.sum(jnp.where(alive > 0, rewards, 0.0), axis=0)

@@ -158,7 +158,8 @@ def plot_learning_curves(groups: dict, path, key: str = "eval/episode_return") -
 
 
 def plot_q_bias(groups: dict, path) -> pathlib.Path:
-    """Q_clip estimate minus the true discounted return (eval/q_bias), mean +- std over seeds."""
+    """The learner's Q estimate (KDAC: Q_clip) minus the true discounted return (eval/q_bias),
+    mean +- std over seeds."""
     return _band_plot(groups, "eval/q_bias", "Q estimate - true discounted return",
                       "overestimation bias, mean and std (band) over seeds", path, zero_line=True,
                       empty_reason="no evaluated state was both far enough from the time limit to "

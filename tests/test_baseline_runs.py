@@ -17,7 +17,8 @@ from test_trainer import random_policy_return
 BASELINES = ("ddpg", "td3", "sac", "tqc")
 TIMING_KEYS = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
 LEARNING = dict(num_envs=8, warmup_steps=1000, batch_size=64, actor_hidden=(64, 64),
-                critic_hidden=(64, 64), num_quantiles=16, log_every=1000, eval_episodes=16)
+                critic_hidden=(64, 64), num_quantiles=16, update_ratio=0.5, log_every=1000,
+                eval_episodes=16)
 
 
 def learned_return(config) -> float:

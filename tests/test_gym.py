@@ -28,10 +28,12 @@ def flags(values: dict) -> list[str]:
     return [f"--{k}={list(v) if isinstance(v, tuple) else v}" for k, v in values.items()]
 
 
-@pytest.mark.parametrize("env", ["gym:Swimmer-v5", "gym:BipedalWalker-v3"])
-def test_cli_run_logs_evaluates_checkpoints_and_exports(env, tmp_path, capsys):
-    code = main(["--env", env, *flags(TINY), "--output_dir", str(tmp_path), "--run_name", "r",
-                 "--no_progress"])
+@pytest.mark.parametrize("env, algorithm", [("gym:Swimmer-v5", "kdac"),
+                                            ("gym:BipedalWalker-v3", "kdac"),
+                                            ("gym:Swimmer-v5", "sac")])  # a sampling actor on the host
+def test_cli_run_logs_evaluates_checkpoints_and_exports(env, algorithm, tmp_path, capsys):
+    code = main(["--env", env, "--algorithm", algorithm, *flags(TINY), "--output_dir",
+                 str(tmp_path), "--run_name", "r", "--no_progress"])
     assert code == 0, capsys.readouterr().err
     run_dir = tmp_path / "r"
     records = read_metrics(run_dir)
