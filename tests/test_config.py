@@ -136,3 +136,26 @@ def test_the_demo_preset_clips_a_quantile_all_run_long():
     """The point_mass demo's own preset never hits K = 0 (no 'clips no quantile' warning)."""
     config = make_config({"env": "point_mass"})
     assert config.unclipped_from() is None and int(config.k_end * config.num_quantiles) >= 1
+
+
+def test_algorithm_presets_and_refusals():
+    """An algorithm's preset sits between the env preset and the flags; bad choices are refused
+    naming the value and what is allowed."""
+    td3 = make_config({"env": "ant", "algorithm": "td3"})
+    assert (td3.act_with, td3.explore_noise, td3.eta) == ("online", 0.1, 1.0)  # env preset kept
+    assert make_config({"algorithm": "td3", "explore_noise": 0.3}).explore_noise == 0.3  # flag wins
+    assert make_config({"algorithm": "sac"}).act_with == "online"
+    with pytest.raises(ConfigError, match=r"algorithm='ppo' is invalid: must be one of kdac, ddpg, "
+                                          r"td3, sac, tqc"):
+        make_config({"algorithm": "ppo"})
+    with pytest.raises(ConfigError, match=r"explore_noise=0.1 is invalid: must be 0 for "
+                                          r"algorithm=sac, which explores by sampling"):
+        make_config({"algorithm": "sac", "explore_noise": 0.1})
+    with pytest.raises(ConfigError, match=r"act_with='target' is invalid: must be online for "
+                                          r"algorithm=tqc"):
+        make_config({"algorithm": "tqc", "act_with": "target"})
+    with pytest.raises(ConfigError, match=r"sweep='eta=0.1,1' is invalid: .*algorithm=td3 takes "
+                                          r"no traced field"):
+        make_config({"algorithm": "td3", "sweep": "eta=0.1,1"})
+    with pytest.raises(ConfigError, match=r"policy_delay=0 is invalid: must be a positive integer"):
+        make_config({"algorithm": "td3", "policy_delay": 0})
