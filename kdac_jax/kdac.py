@@ -12,28 +12,17 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
 from kdac_jax import cuda_sort, fused_target, losses
 from kdac_jax.config import setting_label
-from kdac_jax.learner import (Learner, Policy, action_saturation, actor_critic_flops, adam_step,
-                              deterministic_act, deterministic_policy, polyak)
+from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
+                              actor_critic_flops, adam_step, deterministic_act,
+                              deterministic_policy, init_actor_critic, polyak)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
 HYPERPARAMS = ("k_start", "k_end", "eta")
 """The settings traced per agent (`config.ALGORITHMS`): a sweep's agents may differ in them."""
-
-
-@struct.dataclass
-class TrainState:
-    actor_params: dict
-    critic_params: dict
-    target_actor_params: dict
-    target_critic_params: dict
-    actor_opt_state: optax.OptState
-    critic_opt_state: optax.OptState
-    grad_steps: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,17 +189,10 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
         q = q_clip(critic_params, obs, action, num_clipped)
         return -jnp.mean(q), {"q_clip": jnp.mean(q), "action_saturation": action_saturation(action)}
 
-    def init(key) -> TrainState:
-        actor_key, critic_key = jax.random.split(key)
-        actor_params = policy.init(actor_key, obs_size)
-        critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
-        return TrainState(actor_params=actor_params, critic_params=critic_params,
-                          target_actor_params=actor_params, target_critic_params=critic_params,
-                          actor_opt_state=actor_opt.init(actor_params),
-                          critic_opt_state=critic_opt.init(critic_params),
-                          grad_steps=jnp.zeros((), jnp.int32))
+    def init(key) -> ActorCriticState:
+        return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size)
 
-    def step(state: TrainState, batch: Transition, key, num_clipped, eta):
+    def step(state: ActorCriticState, batch: Transition, key, num_clipped, eta):
         """One gradient step at K = `num_clipped` and temperature `eta` (both may be traced: the
         agents of a sweep differ in them)."""
         # the named scopes label the compiled ops for profiles (bench/profile_update.py)
@@ -247,16 +229,16 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     """KDAC as the trainers' `Learner`: each gradient step at eq. 23's K for the step count."""
     kdac = make_kdac(config, obs_size, action_size)
 
-    def update(state: TrainState, batch: Transition, key, env_steps, hparams):
+    def update(state: ActorCriticState, batch: Transition, key, env_steps, hparams):
         num_clipped = clipped_at(config, env_steps, hparams)
         state, metrics = kdac.step(state, batch, key, num_clipped, hparams["eta"])
         return state, {**metrics, "num_clipped": num_clipped}
 
-    def value(state: TrainState, obs, action, env_steps, hparams):
+    def value(state: ActorCriticState, obs, action, env_steps, hparams):
         """Q_clip(s, a) at the run's current K (eqs. 22, 24)."""
         return kdac.q_clip(state.critic_params, obs, action, clipped_at(config, env_steps, hparams))
 
-    def finite_parts(state: TrainState, metrics):
+    def finite_parts(state: ActorCriticState, metrics):
         return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
                 "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
 

@@ -14,6 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from kdac_jax.networks import Actor
 
@@ -56,6 +57,34 @@ class Learner:
     last_metrics: tuple[str, ...]
     obs_size: int
     action_size: int
+
+
+@struct.dataclass
+class ActorCriticState:
+    """The state of a learner with a deterministic actor and target copies of actor and critic
+    (KDAC, DDPG, TD3)."""
+
+    actor_params: dict
+    critic_params: dict
+    target_actor_params: dict
+    target_critic_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    grad_steps: jax.Array
+
+
+def init_actor_critic(key, policy: Policy, critic: nn.Module, actor_opt, critic_opt, obs_size: int,
+                      action_size: int) -> ActorCriticState:
+    """Fresh networks (the actor from the first half of `key`, the critic from the second), the
+    targets equal to them, fresh optimiser states."""
+    actor_key, critic_key = jax.random.split(key)
+    actor_params = policy.init(actor_key, obs_size)
+    critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
+    return ActorCriticState(actor_params=actor_params, critic_params=critic_params,
+                            target_actor_params=actor_params, target_critic_params=critic_params,
+                            actor_opt_state=actor_opt.init(actor_params),
+                            critic_opt_state=critic_opt.init(critic_params),
+                            grad_steps=jnp.zeros((), jnp.int32))
 
 
 def deterministic_policy(config, action_size: int) -> Policy:

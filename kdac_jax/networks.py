@@ -13,6 +13,14 @@ def hidden_activation(x, layer_norm: bool, name: str):
     return nn.relu(nn.LayerNorm(name=name)(x) if layer_norm else x)
 
 
+def mlp_trunk(x, hidden: Sequence[int], layer_norm: bool):
+    """The hidden layers of an actor, Dense_i then ReLU (after norm_i with `layer_norm`), built
+    inside the calling module's compact method."""
+    for i, width in enumerate(hidden):
+        x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), layer_norm, f"norm_{i}")
+    return x
+
+
 class Actor(nn.Module):
     """Deterministic policy: MLP with ReLU, tanh output in [-1, 1]."""
 
@@ -22,9 +30,7 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        x = obs
-        for i, width in enumerate(self.hidden):
-            x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
+        x = mlp_trunk(obs, self.hidden, self.layer_norm)
         return jnp.tanh(nn.Dense(self.action_size, name=f"Dense_{len(self.hidden)}")(x))
 
 
@@ -112,19 +118,14 @@ LOG_STD_BOUNDS = (-20.0, 2.0)
 """Bounds of the Gaussian actor's log standard deviation (those of SAC's reference code)."""
 
 
-class GaussianActor(nn.Module):
-    """SAC's policy: an MLP with ReLU giving the mean and log standard deviation of a Gaussian over
-    pre-tanh actions; `sample_squashed` draws tanh-squashed actions and their log-probabilities."""
-
-    action_size: int
-    hidden: Sequence[int] = (256, 256)
-    layer_norm: bool = False
+class GaussianActor(Actor):
+    """SAC's policy, with the `Actor`'s fields and hidden layers: the mean and log standard
+    deviation of a Gaussian over pre-tanh actions; `sample_squashed` draws tanh-squashed actions
+    and their log-probabilities."""
 
     @nn.compact
     def __call__(self, obs):
-        x = obs
-        for i, width in enumerate(self.hidden):
-            x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
+        x = mlp_trunk(obs, self.hidden, self.layer_norm)
         mean = nn.Dense(self.action_size, name="mean")(x)
         log_std = jnp.clip(nn.Dense(self.action_size, name="log_std")(x), *LOG_STD_BOUNDS)
         return mean, log_std

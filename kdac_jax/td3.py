@@ -16,23 +16,12 @@ Fields read: those, plus policy_noise, noise_clip, policy_delay (TD3).
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
-from kdac_jax.learner import (Learner, action_saturation, actor_critic_flops, adam_step,
-                              deterministic_act, deterministic_policy, polyak)
+from kdac_jax.learner import (ActorCriticState, Learner, action_saturation, actor_critic_flops,
+                              adam_step, deterministic_act, deterministic_policy,
+                              init_actor_critic, polyak)
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.replay_buffer import Transition
-
-
-@struct.dataclass
-class TD3State:
-    actor_params: dict
-    critic_params: dict
-    target_actor_params: dict
-    target_critic_params: dict
-    actor_opt_state: optax.OptState
-    critic_opt_state: optax.OptState
-    grad_steps: jax.Array
 
 
 def clipped_double_q_target(q_next, reward, discount):
@@ -71,17 +60,10 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
     q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
 
-    def init(key) -> TD3State:
-        actor_key, critic_key = jax.random.split(key)
-        actor_params = policy.init(actor_key, obs_size)
-        critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
-        return TD3State(actor_params=actor_params, critic_params=critic_params,
-                        target_actor_params=actor_params, target_critic_params=critic_params,
-                        actor_opt_state=actor_opt.init(actor_params),
-                        critic_opt_state=critic_opt.init(critic_params),
-                        grad_steps=jnp.zeros((), jnp.int32))
+    def init(key) -> ActorCriticState:
+        return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size)
 
-    def critic_loss(critic_params, state: TD3State, batch: Transition, key):
+    def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key):
         next_action = policy.apply(state.target_actor_params, batch.next_obs)
         if smoothing:
             next_action = smoothed_action(key, next_action, config.policy_noise, config.noise_clip)
@@ -96,7 +78,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         q = q_values(critic_params, obs, action)[0]  # Q_1, as TD3 (and DDPG's only critic)
         return -jnp.mean(q), {"action_saturation": action_saturation(action)}
 
-    def update(state: TD3State, batch: Transition, key, env_steps, hparams):
+    def update(state: ActorCriticState, batch: Transition, key, env_steps, hparams):
         (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, state, batch, key)
         critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
@@ -105,7 +87,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         # the actor's loss is logged every step; its gradient is taken only on the delayed steps
         a_loss, a_aux = actor_loss(state.actor_params, critic_params, batch.obs)
 
-        def actor_and_targets(state: TD3State) -> TD3State:
+        def actor_and_targets(state: ActorCriticState) -> ActorCriticState:
             a_grads = jax.grad(lambda p: actor_loss(p, state.critic_params, batch.obs)[0])(
                 state.actor_params)
             actor_params, actor_opt_state = adam_step(actor_opt, a_grads, state.actor_opt_state,
@@ -120,11 +102,11 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
         return state.replace(grad_steps=state.grad_steps + 1), metrics
 
-    def value(state: TD3State, obs, action, env_steps, hparams):
+    def value(state: ActorCriticState, obs, action, env_steps, hparams):
         """Q_1(s, a), the critic the actor ascends."""
         return q_values(state.critic_params, obs, action)[0]
 
-    def finite_parts(state: TD3State, metrics):
+    def finite_parts(state: ActorCriticState, metrics):
         return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
                 "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
 

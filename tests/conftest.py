@@ -64,6 +64,21 @@ def tiny_config(**overrides) -> KDACConfig:
     return KDACConfig(**{**TINY, **overrides}).validate()
 
 
+def random_transitions(key, batch: int, obs_size: int, action_size: int):
+    """A fixed random batch of transitions; every fourth one terminates."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdac_jax.replay_buffer import Transition
+
+    k = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k[0], (batch, obs_size)),
+                      action=jax.random.uniform(k[1], (batch, action_size), minval=-1, maxval=1),
+                      reward=jax.random.normal(k[2], (batch,)),
+                      next_obs=jax.random.normal(k[3], (batch, obs_size)),
+                      terminated=(jnp.arange(batch) % 4 == 0).astype(jnp.float32))
+
+
 def cli_flags(**overrides) -> list[str]:
     """`train.py` flags for the tiny config (with overrides), progress bar off."""
     def text(value):

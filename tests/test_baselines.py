@@ -9,19 +9,15 @@ import pytest
 
 from kdac_jax import algorithms, networks, sac, td3, tqc
 from kdac_jax.config import make_config
-from kdac_jax.replay_buffer import Transition
+
+from conftest import random_transitions
 
 OBS, ACT, B = 5, 3, 16
 RNG = np.random.default_rng(0)
 
 
 def make_batch(key):
-    k = jax.random.split(key, 4)
-    return Transition(obs=jax.random.normal(k[0], (B, OBS)),
-                      action=jax.random.uniform(k[1], (B, ACT), minval=-1, maxval=1),
-                      reward=jax.random.normal(k[2], (B,)),
-                      next_obs=jax.random.normal(k[3], (B, OBS)),
-                      terminated=(jnp.arange(B) % 4 == 0).astype(jnp.float32))
+    return random_transitions(key, B, OBS, ACT)
 
 
 def baseline_config(algorithm, **overrides):

@@ -10,20 +10,14 @@ import pytest
 
 from kdac_jax import losses
 from kdac_jax.kdac import make_kdac as make_learner, sample_mc_actions
-from kdac_jax.replay_buffer import Transition
 
-from conftest import np_target, tiny_config
+from conftest import np_target, random_transitions, tiny_config
 
 OBS, ACT, B = 5, 3, 16
 
 
 def make_batch(key):
-    k = jax.random.split(key, 4)
-    return Transition(obs=jax.random.normal(k[0], (B, OBS)),
-                      action=jax.random.uniform(k[1], (B, ACT), minval=-1, maxval=1),
-                      reward=jax.random.normal(k[2], (B,)),
-                      next_obs=jax.random.normal(k[3], (B, OBS)),
-                      terminated=(jnp.arange(B) % 4 == 0).astype(jnp.float32))
+    return random_transitions(key, B, OBS, ACT)
 
 
 def tree_all(pred, tree):
