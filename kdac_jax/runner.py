@@ -244,9 +244,12 @@ class _Sinks:
 
 def use_compilation_cache(config) -> None:
     """Points JAX's persistent compilation cache at `config.compilation_cache_dir`: before the
-    process's first compile, or JAX leaves the cache off for the rest of the process."""
+    process's first compile, or JAX leaves the cache off for the rest of the process. Every
+    program is kept, however fast it compiled (JAX's default skips those under 1 s, so whether a
+    small program was cached depended on the machine's load)."""
     if config.compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):

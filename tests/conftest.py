@@ -16,10 +16,12 @@ def pytest_configure(config):
     main pytest process and inherited by its xdist workers and every subprocess a test starts:
     the many tests that compile the same tiny programs compile them once (about half the suite's
     time on 2 cores). The programs and their results are the same; only compiling is skipped.
-    A test that sets its own cache dir (--compilation_cache_dir) uses that one."""
+    A test that sets its own cache dir (--compilation_cache_dir) uses that one. Every program is
+    kept, however fast it compiled (JAX's default skips those under 1 s: most of these)."""
     if os.environ.get("PYTEST_XDIST_WORKER") or SUITE_CACHE_VAR in os.environ:
         return
     os.environ[SUITE_CACHE_VAR] = tempfile.mkdtemp(prefix="kdac-test-jax-cache-")
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     config._kdac_suite_cache = os.environ[SUITE_CACHE_VAR]
 
 
