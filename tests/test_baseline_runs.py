@@ -28,7 +28,7 @@ def learning_config(algorithm, **overrides):
 def test_learns_point_mass_with_two_seeds_and_resumes_exactly(algorithm, tmp_path):
     def run(name, total_steps, stop_after=None):
         config = learning_config(algorithm, env="point_mass", total_steps=total_steps,
-                                 buffer_size=8000, num_seeds=2, eval_every=2000,
+                                 buffer_size=7000, num_seeds=2, eval_every=2000,
                                  checkpoint_every=2000, keep_checkpoints=10,
                                  output_dir=str(tmp_path), run_name=name)
         run_dir = runner.new_run_dir(config)
@@ -37,7 +37,7 @@ def test_learns_point_mass_with_two_seeds_and_resumes_exactly(algorithm, tmp_pat
             runner.train(config, run_dir, resume=True, progress=False)
         return config, run_dir
 
-    config, full = run("full", 8000)
+    config, full = run("full", 7000)
     records = read_metrics(full)
     random_return = random_policy_return(config)
     # both seeds learn (KDAC's test asks the same margin at 12k steps; trained policies score
