@@ -38,7 +38,7 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)
-    # the long tests first, so that two workers end together rather than one waiting on the other
+    # the long tests first (longest-first scheduling; measured no faster or slower on 2 workers)
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
