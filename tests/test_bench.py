@@ -52,6 +52,21 @@ def test_brax_sac_run_logs_curves_our_plots_read(tmp_path):
     assert values.shape == (2, len(steps)) and len(steps) == 3
     assert np.all(np.isfinite(values))
     assert not list(out.glob("*.partial.jsonl"))  # each seed's running log is gone once it ends
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted(summary["seeds"]) == ["0", "1"] and summary["seeds"]["1"]["wall_s"] > 0
+    # seeds run in separate commands join into one group's log; a seed in two runs is refused
+    other = tmp_path / "other"
+    shutil.copytree(out, other)
+    summary["seeds"] = {"2": summary["seeds"]["0"], "3": summary["seeds"]["1"]}
+    (other / "summary.json").write_text(json.dumps(summary))
+    run("brax_sac_run.py", "--merge", f"{out},{other}", "--out_dir", str(tmp_path / "group"))
+    joined = [json.loads(line) for line in (tmp_path / "group" / "metrics.jsonl").read_text().splitlines()]
+    first = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["eval/episode_return/seed_2"] for r in joined] == [r["eval/episode_return/seed_0"] for r in first]
+    assert len(json.loads((tmp_path / "group" / "summary.json").read_text())["seeds"]) == 4
+    refused = subprocess.run([sys.executable, str(BENCH / "brax_sac_run.py"), "--merge", f"{out},{out}",
+                              "--out_dir", str(tmp_path / "twice")], cwd=BENCH, capture_output=True, text=True)
+    assert refused.returncode != 0 and "seed 0 is in two of the merged runs" in refused.stderr
 
 
 def test_profile_script_times_traces_and_summarises(tmp_path):
