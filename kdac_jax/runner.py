@@ -429,8 +429,9 @@ class _StopRequests:
 
 
 def _check_finite(metrics: dict, env_steps: int, last_good: int | None) -> None:
-    flags = [key for key in metrics if key.startswith("training/finite_")]
-    bad = [key.removeprefix("training/finite_") for key in flags if not np.all(metrics.pop(key))]
+    flags = {key.removeprefix("training/finite_"): bool(np.all(metrics.pop(key)))
+             for key in [k for k in metrics if k.startswith("training/finite_")]}
+    bad = [part for part, finite in sorted(flags.items()) if not finite]
     if bad:
         raise NonFiniteError(f"non-finite {' and '.join(bad)} loss or parameters in the chunk ending "
                              f"at env step {env_steps}; stopped without saving ({_kept(last_good)})")
