@@ -33,6 +33,8 @@ for variant in "$@"; do
     critic_ln) flags=(--critic_layer_norm true) ;;                # LayerNorm in the critic
     ln) flags=(--critic_layer_norm true --actor_layer_norm true) ;;
     actor_lr1e4) flags=(--actor_lr 1e-4) ;;
+    monotone) flags=(--quantile_head monotone) ;;                  # no sorts (speed option)
+    bf16) flags=(--matmul_dtype bfloat16) ;;                       # bf16 products (speed option)
     ddpg|td3|sac|tqc) flags=(--algorithm "$variant") ;;             # the baselines, same trainer
     brax_sac)
       python bench/brax_sac_run.py --env "$env" --seeds "$(seq -s, 0 $((seeds - 1)))" \

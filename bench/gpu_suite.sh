@@ -29,6 +29,7 @@ for s in $sections; do
     profile_scopes) for v in free:target_kernel=xla fused:target_kernel=cuda; do  # kernels by named scope: command buffers off, so each kernel names its HLO op
         XLA_FLAGS="--xla_gpu_enable_command_buffer=" run "profile_${v%%:*}" 200 profile_update.py --seconds 6 --label "${v%%:*}" --set "${v#*:}"; done ;;
     cuda_sort_64) run cuda_sort_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set sort_kernel=cuda ;;
+    bf16_64) run bf16_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set matmul_dtype=bfloat16 ;;  # every product in bf16
     monotone_64) run monotone_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set quantile_head=monotone ;;  # no sorts
     algos_64) run algos_64 560 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 8 --algos kdac,ddpg,td3,sac,tqc,brax_sac --sac_epoch_vec_steps 50 ;;  # the paper's Fig. 6, same trainer
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;

@@ -3,7 +3,8 @@ buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what 
 
   python bench/update_variants.py --base OLD/kdac_jax/kdac.py --out FILE
 Variants: the current learner in float32, with `target_dtype=bfloat16`, with
-`quantile_head=monotone` (no sorts), on a CUDA GPU with `sort_kernel=cuda` and with
+`quantile_head=monotone` (no sorts), with `matmul_dtype=bfloat16` (every network product in
+bfloat16, float32 accumulation), on a CUDA GPU with `sort_kernel=cuda` and with
 `target_kernel=cuda`, and, with --base, an
 earlier `kdac.py` (loaded from its file; it must offer `make_kdac` and work with this checkout's
 other modules).
@@ -92,6 +93,9 @@ def main():
                     args.action_size),
                 "monotone_head": kdac.make_kdac(
                     dataclasses.replace(config, quantile_head="monotone"), args.obs_size,
+                    args.action_size),
+                "bf16_matmuls": kdac.make_kdac(
+                    dataclasses.replace(config, matmul_dtype="bfloat16"), args.obs_size,
                     args.action_size)}
     if jax.default_backend() == "gpu":
         for name, field in (("cuda_sort", "sort_kernel"), ("fused_target", "target_kernel")):

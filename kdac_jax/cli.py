@@ -19,6 +19,7 @@ HELP_GROUPS = (("algorithm and environment", "algorithm"), ("devices and seeds",
                ("baselines: TD3, SAC, TQC (paper Section IV)", "policy_noise"),
                ("logging, evaluation, checkpoints", "log_every"))
 CHOICES = {"algorithm": "{" + ",".join(config_lib.ALGORITHMS) + "}", "backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
+           "matmul_dtype": "{float32,bfloat16}",
            "sort_kernel": "{xla,cuda}", "target_kernel": "{auto,xla,cuda}", "quantile_head": "{free,monotone}",
            "act_with": "{target,online}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 

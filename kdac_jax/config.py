@@ -111,6 +111,11 @@ class KDACConfig:
     """Critic output layer: free, N unconstrained outputs sorted wherever eqs. 21-29 index quantiles
     (the paper), or monotone, theta_1 + cumulative softplus increments, ascending by construction so
     that no sort is needed (non-crossing quantiles; not in the paper, an option for speed)."""
+    matmul_dtype: str = "float32"
+    """Dtype of every network's matrix products (actor, critic and their targets, any algorithm):
+    float32, or bfloat16 with float32 accumulation and result (mixed precision, FastTD3's default;
+    not in the paper, an option for speed on GPUs; on a CPU bfloat16 products are emulated and
+    slower). Parameters, activations and losses stay float32, so a resume may switch it."""
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
@@ -430,6 +435,8 @@ class KDACConfig:
                  f"must keep 4 (1 + mc_samples) num_quantiles <= {FUSED_TARGET_MAX_TILE_BYTES} bytes "
                  f"with target_kernel=cuda (one state's rows in shared memory; here {tile})")
         need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
+             "must be float32 or bfloat16")
+        need(self.matmul_dtype in ("float32", "bfloat16"), "matmul_dtype",
              "must be float32 or bfloat16")
         need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,
              "wandb_project", "needs the wandb package: pip install -e '.[wandb]' (or leave it empty)")

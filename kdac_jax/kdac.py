@@ -133,7 +133,7 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
     policy = make_policy(config, action_size)
     actor = policy.module
     critic = QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
-                            config.critic_layer_norm, config.monotone_head)
+                            config.critic_layer_norm, config.monotone_head, config.matmul_dtype)
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
     sort = quantile_sort(config)
     kl_target = kl_target_from_pass(config, sort) if config.kl_regularization else None

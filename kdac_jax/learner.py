@@ -89,7 +89,7 @@ def init_actor_critic(key, policy: Policy, critic: nn.Module, actor_opt, critic_
 
 def deterministic_policy(config, action_size: int) -> Policy:
     """The MLP actor with tanh output of KDAC, DDPG and TD3, sized from the config."""
-    actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
+    actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm, config.matmul_dtype)
     return Policy(module=actor, init=lambda key, obs_size: actor.init(key, jnp.zeros((1, obs_size))),
                   apply=actor.apply)
 

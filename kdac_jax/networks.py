@@ -1,5 +1,6 @@
 """Flax actor pi(s; phi) and quantile critic theta(s, a; psi) (paper Section III-B, Table II)."""
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
@@ -7,17 +8,82 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+def mixed_dot_general(matmul_dtype: str):
+    """The `dot_general` of every Dense layer: float32 as is (None: flax's `lax.dot_general`), or
+    `mixed_matmul` in `matmul_dtype` (mixed precision as FastTD3 ships it)."""
+    if matmul_dtype == "float32":
+        return None
+    dtype = jnp.dtype(matmul_dtype)
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+        if dimension_numbers != (((lhs.ndim - 1,), (0,)), ((), ())) or rhs.ndim != 2:
+            raise ValueError(f"mixed precision covers x [..., I] @ W [I, O] only, not {dimension_numbers}")
+        return mixed_matmul(lhs, rhs, dtype)
+
+    return dot_general
+
+
+def low_precision_product(lhs, rhs, dimension_numbers):
+    """lax.dot_general of two low-precision (bfloat16) operands, accumulated and returned in
+    float32. XLA's CPU runtime has no bfloat16 x bfloat16 = float32 product for batched operands
+    (critic ensembles, vmapped seeds), so on the CPU the operands are widened first: the same
+    products (the product of two bfloat16 values is exact in float32), summed in float32 as on a
+    GPU. Elsewhere the product takes the bfloat16 operands themselves (tensor cores)."""
+    if jax.default_backend() == "cpu":
+        lhs, rhs = lhs.astype(jnp.float32), rhs.astype(jnp.float32)
+    return jax.lax.dot_general(lhs, rhs, dimension_numbers, preferred_element_type=jnp.float32)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def mixed_matmul(x, kernel, dtype):
+    """x [..., I] @ kernel [I, O] with both operands rounded to `dtype` (bfloat16) and the product
+    accumulated and returned in float32; the backward products take `dtype` operands too (the
+    cotangent rounded like the forward operands) and return float32 gradients. Parameters,
+    activations, norms and losses stay float32: only the products' inputs are rounded."""
+    return _mixed_matmul_fwd(x, kernel, dtype)[0]
+
+
+def _mixed_matmul_fwd(x, kernel, dtype):
+    x_low, kernel_low = x.astype(dtype), kernel.astype(dtype)
+    out = low_precision_product(x_low, kernel_low, (((x.ndim - 1,), (0,)), ((), ())))
+    # zero-size stand-ins carry the operands' own dtypes, which their gradients must have
+    return out, (x_low, kernel_low, jnp.zeros(0, x.dtype), jnp.zeros(0, kernel.dtype))
+
+
+def _mixed_matmul_bwd(dtype, residuals, grad):
+    x_low, kernel_low, x_like, kernel_like = residuals
+    grad_low = grad.astype(dtype)
+    grad_x = low_precision_product(grad_low, kernel_low, (((grad.ndim - 1,), (1,)), ((), ())))
+    rows = lambda a: a.reshape(-1, a.shape[-1])
+    grad_kernel = low_precision_product(rows(x_low), rows(grad_low), (((0,), (0,)), ((), ())))
+    return grad_x.astype(x_like.dtype), grad_kernel.astype(kernel_like.dtype)
+
+
+mixed_matmul.defvjp(_mixed_matmul_fwd, _mixed_matmul_bwd)
+
+
+def matmul(x, kernel, matmul_dtype: str):
+    """x [..., I] @ kernel [I, O] in `matmul_dtype` (`mixed_matmul`; float32: a plain product)."""
+    if matmul_dtype == "float32":
+        return x @ kernel
+    return mixed_matmul(x, kernel, jnp.dtype(matmul_dtype))
+
+
+def dense(features: int, name: str, matmul_dtype: str, **kwargs) -> nn.Dense:
+    """nn.Dense whose product takes `matmul_dtype` (`mixed_dot_general`)."""
+    return nn.Dense(features, name=name, dot_general=mixed_dot_general(matmul_dtype), **kwargs)
+
 
 def hidden_activation(x, layer_norm: bool, name: str):
     """ReLU, after a LayerNorm when `layer_norm` is set (a deviation from the paper, off by default)."""
     return nn.relu(nn.LayerNorm(name=name)(x) if layer_norm else x)
 
 
-def mlp_trunk(x, hidden: Sequence[int], layer_norm: bool):
+def mlp_trunk(x, hidden: Sequence[int], layer_norm: bool, matmul_dtype: str = "float32"):
     """The hidden layers of an actor, Dense_i then ReLU (after norm_i with `layer_norm`), built
     inside the calling module's compact method."""
     for i, width in enumerate(hidden):
-        x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), layer_norm, f"norm_{i}")
+        x = hidden_activation(dense(width, f"Dense_{i}", matmul_dtype)(x), layer_norm, f"norm_{i}")
     return x
 
 
@@ -27,11 +93,12 @@ class Actor(nn.Module):
     action_size: int
     hidden: Sequence[int] = (256, 256)
     layer_norm: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs):
-        x = mlp_trunk(obs, self.hidden, self.layer_norm)
-        return jnp.tanh(nn.Dense(self.action_size, name=f"Dense_{len(self.hidden)}")(x))
+        x = mlp_trunk(obs, self.hidden, self.layer_norm, self.matmul_dtype)
+        return jnp.tanh(dense(self.action_size, f"Dense_{len(self.hidden)}", self.matmul_dtype)(x))
 
 
 class StateActionDense(nn.Module):
@@ -45,6 +112,7 @@ class StateActionDense(nn.Module):
     """
 
     features: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs, action):
@@ -53,7 +121,8 @@ class StateActionDense(nn.Module):
                             (obs_size + action.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         kernel, bias = kernel.astype(obs.dtype), bias.astype(obs.dtype)
-        return obs @ kernel[:obs_size] + action @ kernel[obs_size:] + bias
+        return (matmul(obs, kernel[:obs_size], self.matmul_dtype)
+                + matmul(action, kernel[obs_size:], self.matmul_dtype) + bias)
 
 
 MONOTONE_STEP_INIT = 0.01
@@ -82,18 +151,21 @@ class QuantileCritic(nn.Module):
     hidden: Sequence[int] = (256, 256)
     layer_norm: bool = False
     monotone: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs, action):
-        x = hidden_activation(StateActionDense(self.hidden[0], name="Dense_0")(obs, action),
-                              self.layer_norm, "norm_0")
+        first = StateActionDense(self.hidden[0], self.matmul_dtype, name="Dense_0")
+        x = hidden_activation(first(obs, action), self.layer_norm, "norm_0")
         for i, width in enumerate(self.hidden[1:], start=1):
-            x = hidden_activation(nn.Dense(width, name=f"Dense_{i}")(x), self.layer_norm, f"norm_{i}")
+            x = hidden_activation(dense(width, f"Dense_{i}", self.matmul_dtype)(x), self.layer_norm,
+                                  f"norm_{i}")
+        head = f"Dense_{len(self.hidden)}"
         if not self.monotone:
-            return nn.Dense(self.num_quantiles, name=f"Dense_{len(self.hidden)}")(x)
+            return dense(self.num_quantiles, head, self.matmul_dtype)(x)
         step_bias = float(np.log(np.expm1(MONOTONE_STEP_INIT)))
         bias_init = lambda key, shape, dtype: jnp.full(shape, step_bias, dtype).at[0].set(0.0)
-        raw = nn.Dense(self.num_quantiles, bias_init=bias_init, name=f"Dense_{len(self.hidden)}")(x)
+        raw = dense(self.num_quantiles, head, self.matmul_dtype, bias_init=bias_init)(x)
         return monotone_quantiles(raw)
 
 
@@ -106,12 +178,14 @@ class CriticEnsemble(nn.Module):
     num_outputs: int
     hidden: Sequence[int] = (256, 256)
     layer_norm: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs, action):
         stacked = nn.vmap(QuantileCritic, variable_axes={"params": 0}, split_rngs={"params": True},
                           in_axes=None, out_axes=0, axis_size=self.num_critics)
-        return stacked(self.num_outputs, tuple(self.hidden), self.layer_norm, name="critics")(obs, action)
+        return stacked(self.num_outputs, tuple(self.hidden), self.layer_norm,
+                       matmul_dtype=self.matmul_dtype, name="critics")(obs, action)
 
 
 LOG_STD_BOUNDS = (-20.0, 2.0)
@@ -125,9 +199,9 @@ class GaussianActor(Actor):
 
     @nn.compact
     def __call__(self, obs):
-        x = mlp_trunk(obs, self.hidden, self.layer_norm)
-        mean = nn.Dense(self.action_size, name="mean")(x)
-        log_std = jnp.clip(nn.Dense(self.action_size, name="log_std")(x), *LOG_STD_BOUNDS)
+        x = mlp_trunk(obs, self.hidden, self.layer_norm, self.matmul_dtype)
+        mean = dense(self.action_size, "mean", self.matmul_dtype)(x)
+        log_std = jnp.clip(dense(self.action_size, "log_std", self.matmul_dtype)(x), *LOG_STD_BOUNDS)
         return mean, log_std
 
 

@@ -74,7 +74,8 @@ def update_flops(config, obs_size: int, action_size: int) -> float:
 
 def make_policy(config, action_size: int) -> Policy:
     """The deterministic policy of a Gaussian actor: its mean action tanh(mu(s))."""
-    actor = GaussianActor(action_size, tuple(config.actor_hidden), config.actor_layer_norm)
+    actor = GaussianActor(action_size, tuple(config.actor_hidden), config.actor_layer_norm,
+                          config.matmul_dtype)
     return Policy(module=actor, init=lambda key, obs_size: actor.init(key, jnp.zeros((1, obs_size))),
                   apply=lambda params, obs: jnp.tanh(actor.apply(params, obs)[0]))
 
@@ -158,7 +159,7 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
 def make_learner(config, obs_size: int, action_size: int) -> Learner:
     """SAC: two critics of one Q value each, the min of the two in the target and the actor loss."""
     soft = SoftCritic(module=CriticEnsemble(2, 1, tuple(config.critic_hidden),
-                                            config.critic_layer_norm),
+                                            config.critic_layer_norm, config.matmul_dtype),
                       target=soft_td_target, loss=twin_soft_critic_loss,
                       estimate=lambda q: jnp.min(q[..., 0], axis=0))
     return make_soft_actor_critic(config, obs_size, action_size, soft)

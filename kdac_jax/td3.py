@@ -56,7 +56,8 @@ def make_policy(config, action_size: int):
 def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: bool,
           policy_delay: int) -> Learner:
     policy = make_policy(config, action_size)
-    critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm)
+    critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm,
+                            config.matmul_dtype)
     q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
     actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
 

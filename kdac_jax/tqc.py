@@ -55,7 +55,8 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     kept = (config.num_quantiles - dropped_per_critic(config)) * config.num_critics
     soft = SoftCritic(
         module=CriticEnsemble(config.num_critics, config.num_quantiles,
-                              tuple(config.critic_hidden), config.critic_layer_norm),
+                              tuple(config.critic_hidden), config.critic_layer_norm,
+                              config.matmul_dtype),
         target=lambda q, log_prob, alpha, reward, discount: truncated_mixture_target(
             q, log_prob, alpha, reward, discount, kept),
         loss=quantile_huber_loss, estimate=lambda q: jnp.mean(q, axis=(0, 2)))

@@ -193,3 +193,29 @@ def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     assert float(jnp.max(jnp.abs(acted[0]))) <= 1.0
     assert bool(jnp.any(acted[0] != acted[1]))  # exploration: noise or sampling
     assert learner.value(state, obs, first, jnp.int32(0), {}).shape == (B,)
+
+
+@pytest.mark.parametrize("algorithm", ["kdac", "ddpg", "td3", "sac", "tqc"])
+def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
+    """matmul_dtype=bfloat16: every matrix product of an update (forward and backward, targets
+    included) takes bfloat16 operands and a float32 result; the update's losses and new
+    parameters are float32, finite and close to the float32 update's."""
+    from kdac_jax.agent import member_hyperparams
+    from test_networks import dot_operand_dtypes
+
+    results = {}
+    for dtype in ("float32", "bfloat16"):
+        config = baseline_config(algorithm, matmul_dtype=dtype, mc_samples=4)
+        learner = algorithms.make_learner(config, OBS, ACT)
+        state = learner.init(jax.random.PRNGKey(0))
+        args = (state, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), jnp.int32(0),
+                member_hyperparams(config))
+        dots = dot_operand_dtypes(learner.update, *args)
+        assert dots and all(d == (dtype, dtype, "float32") for d in dots), (dtype, sorted(set(dots)))
+        results[dtype] = jax.jit(learner.update)(*args)
+    (mixed, mixed_metrics), (plain, plain_metrics) = results["bfloat16"], results["float32"]
+    for new, ref in zip(jax.tree.leaves(mixed.critic_params), jax.tree.leaves(plain.critic_params)):
+        assert new.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(new)))
+        np.testing.assert_allclose(new, ref, rtol=0.05, atol=2e-3)
+    loss, ref_loss = (float(m["critic_loss"]) for m in (mixed_metrics, plain_metrics))
+    assert np.isfinite(loss) and loss != ref_loss and abs(loss - ref_loss) < 2e-2 * abs(ref_loss)

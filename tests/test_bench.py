@@ -153,10 +153,11 @@ def test_update_variants_script_times_each_variant(tmp_path):
     run("update_variants.py", "--updates", "5", "--repeats", "1", "--obs_size", "4", "--action_size",
         "2", "--set", "num_quantiles=4", "mc_samples=2", "batch_size=8", "--out", str(out))
     rows = json.loads(out.read_text())["rows"]
-    assert [r["variant"] for r in rows] == ["current_fp32", "current_bf16_target", "monotone_head"]
+    assert [r["variant"] for r in rows] == ["current_fp32", "current_bf16_target", "monotone_head",
+                                            "bf16_matmuls"]
     assert all(r["updates_per_s"] > 0 and r["critic_finite"] for r in rows)
     # the variants are different programs: their critics after the same updates differ
-    assert len({r["critic_checksum"] for r in rows}) == 3
+    assert len({r["critic_checksum"] for r in rows}) == 4
 
 
 def test_baseline_return_script_scores_random_and_zero_actions():

@@ -51,6 +51,7 @@ BAD = [
     ({"actor_hidden": (0, 4)}, "actor_hidden"),
     ({"warmup_steps": 5000}, "warmup_steps=5000 is invalid: must be < total_steps=4000"),
     ({"target_dtype": "float16"}, "target_dtype='float16' is invalid: must be float32 or bfloat16"),
+    ({"matmul_dtype": "float16"}, "matmul_dtype='float16' is invalid: must be float32 or bfloat16"),
     ({"quantile_head": "sorted"}, "quantile_head='sorted' is invalid: must be one of free, monotone"),
     ({"sort_kernel": "cuda", "num_quantiles": 600},
      "num_quantiles=600 is invalid: must be <= 512 with sort_kernel=cuda"),
