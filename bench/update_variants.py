@@ -115,7 +115,7 @@ def main():
         print(f"{name:>20}: {rows[-1]['updates_per_s']:8,.0f} updates/s "
               f"({rows[-1]['us_per_update']:.0f} us), compile {rows[-1]['compile_s']:.1f} s, "
               f"spread {rows[-1]['spread']:.1%}", flush=True)
-    write_results(args.out, rows, "update_variants")
+        write_results(args.out, rows, "update_variants")  # after each: a cut run keeps its rows
 
 
 if __name__ == "__main__":
