@@ -101,10 +101,13 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     assert "compiling" not in proc.stderr and hashes(run_dir) == before
     first = json.loads((run_dir / "summary.json").read_text())
 
-    proc = train("--resume", str(run_dir), "--total_steps", "1500", "--no_progress")
+    # the extension also switches the products to bfloat16: the parameters are float32 either way
+    proc = train("--resume", str(run_dir), "--total_steps", "1500", "--matmul_dtype", "bfloat16",
+                 "--no_progress")
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] == 1500 and checkpoint.latest_step(run_dir) == 1500
+    assert "matmul_dtype: bfloat16" in (run_dir / "config.yaml").read_text()
     records = read_metrics(run_dir)
     # the extension first completes the chunk the old end cut short: records on the run's grid
     assert [r["env_steps"] for r in records][-4:] == [1132, 1200, 1400, 1500]
