@@ -334,11 +334,14 @@ def _try_summary(sinks, records, env_steps, ended: str) -> None:
 
 
 def _warn_about(config) -> None:
-    """What a user should know before a run starts: rounded step counts, the learner's own
-    warnings (KDAC: a K of 0 by rounding)."""
+    """What a user should know before a run starts: rounded step counts, bfloat16 products that
+    gain nothing on the CPU, the learner's own warnings (KDAC: a K of 0 by rounding)."""
     if config.end_env_steps != config.total_steps:
         _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
              f"(whole vectorised steps of num_envs={config.num_envs})")
+    if config.matmul_dtype != "float32" and jax.default_backend() == "cpu":
+        _say(f"matmul_dtype={config.matmul_dtype} on the CPU: the rounded operands are widened to "
+             "float32 for each product (the same values), so it runs no faster than float32")
     for line in algorithms.of(config).start_warnings(config):
         _say(line)
 

@@ -108,6 +108,7 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] == 1500 and checkpoint.latest_step(run_dir) == 1500
     assert "matmul_dtype: bfloat16" in (run_dir / "config.yaml").read_text()
+    assert "matmul_dtype=bfloat16 on the CPU: the rounded operands are widened" in proc.stderr
     records = read_metrics(run_dir)
     # the extension first completes the chunk the old end cut short: records on the run's grid
     assert [r["env_steps"] for r in records][-4:] == [1132, 1200, 1400, 1500]
