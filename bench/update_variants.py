@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from common import add_set_argument, set_overrides, timed_compile, write_results
 from profile_update import kernel_summary
-from kdac_jax import kdac
+from kdac_jax import fused_target, kdac
 from kdac_jax.config import make_config
 from kdac_jax.replay_buffer import Transition
 
@@ -87,30 +87,26 @@ def main():
     batches = random_batches(jax.random.PRNGKey(2), args.updates, config.batch_size,
                              args.obs_size, args.action_size)
     num_clipped = jnp.int32(int(config.k_start * config.num_quantiles))
-    variants = {"current_fp32": kdac.make_kdac(config, args.obs_size, args.action_size),
-                "current_bf16_target": kdac.make_kdac(
-                    dataclasses.replace(config, target_dtype="bfloat16"), args.obs_size,
-                    args.action_size),
-                "monotone_head": kdac.make_kdac(
-                    dataclasses.replace(config, quantile_head="monotone"), args.obs_size,
-                    args.action_size),
-                "bf16_matmuls": kdac.make_kdac(
-                    dataclasses.replace(config, matmul_dtype="bfloat16"), args.obs_size,
-                    args.action_size)}
+    settings = {"current_fp32": config,
+                "current_bf16_target": dataclasses.replace(config, target_dtype="bfloat16"),
+                "monotone_head": dataclasses.replace(config, quantile_head="monotone"),
+                "bf16_matmuls": dataclasses.replace(config, matmul_dtype="bfloat16")}
     if jax.default_backend() == "gpu":
         for name, field in (("cuda_sort", "sort_kernel"), ("fused_target", "target_kernel")):
-            variants[name] = kdac.make_kdac(
-                dataclasses.replace(config, **{field: "cuda"}), args.obs_size, args.action_size)
+            settings[name] = dataclasses.replace(config, **{field: "cuda"})
+    variants = {name: (c, kdac.make_kdac(c, args.obs_size, args.action_size))
+                for name, c in settings.items()}
     if args.base:
         spec = importlib.util.spec_from_file_location("base_learner", args.base)
         base = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(base)
-        variants = {"base_fp32": base.make_kdac(config, args.obs_size, args.action_size),
+        variants = {"base_fp32": (config, base.make_kdac(config, args.obs_size, args.action_size)),
                     **variants}
     rows = []
-    for name, learner in variants.items():
+    for name, (setting, learner) in variants.items():
         rows.append({"variant": name, "batch_size": config.batch_size,
                      "num_quantiles": config.num_quantiles, "mc_samples": config.mc_samples,
+                     "target_kernel": fused_target.resolve(setting),  # auto resolved: which ran
                      **time_updates(learner, batches, num_clipped, config.eta, args.repeats)})
         print(f"{name:>20}: {rows[-1]['updates_per_s']:8,.0f} updates/s "
               f"({rows[-1]['us_per_update']:.0f} us), compile {rows[-1]['compile_s']:.1f} s, "

@@ -156,6 +156,7 @@ def test_update_variants_script_times_each_variant(tmp_path):
     assert [r["variant"] for r in rows] == ["current_fp32", "current_bf16_target", "monotone_head",
                                             "bf16_matmuls"]
     assert all(r["updates_per_s"] > 0 and r["critic_finite"] for r in rows)
+    assert {r["target_kernel"] for r in rows} == {"xla"}  # auto resolves to xla on the CPU
     # the variants are different programs: their critics after the same updates differ
     assert len({r["critic_checksum"] for r in rows}) == 4
 
