@@ -114,8 +114,9 @@ class KDACConfig:
     matmul_dtype: str = "float32"
     """Dtype of every network's matrix products (actor, critic and their targets, any algorithm):
     float32, or bfloat16 with float32 accumulation and result (mixed precision, FastTD3's default;
-    not in the paper, an option for speed on GPUs; on a CPU bfloat16 products are emulated and
-    slower). Parameters, activations and losses stay float32, so a resume may switch it."""
+    not in the paper, an option for speed on GPUs; on a CPU the rounded operands are widened to
+    float32 for each product, so it gains nothing there). Parameters, activations and losses stay
+    float32, so a resume may switch it."""
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+
 def mixed_dot_general(matmul_dtype: str):
     """The `dot_general` of every Dense layer: float32 as is (None: flax's `lax.dot_general`), or
     `mixed_matmul` in `matmul_dtype` (mixed precision as FastTD3 ships it)."""
