@@ -1,18 +1,30 @@
 #!/usr/bin/env bash
 # The GPU measurements of docs/BENCHMARKS.md, one section per argument (all by default), each with its
-# own time limit so one slow section cannot take the others down. Results: $OUT (or bench/results).
+# own time limit so one slow section cannot take the others down, and all of them together inside
+# BUDGET_S seconds (default 540: one GPU command): a section is cut to what is left, and skipped when
+# under 30 s is left. Each section writes its JSON as it ends. Results: $OUT (or bench/results).
 #   bash bench/gpu_suite.sh env kdac_sac_64 kdac_sac_1024
+#   bash bench/gpu_suite.sh lease    # what every lease starts with: the same-lease speed table
 set -u
+deadline=$(( $(date +%s) + ${BUDGET_S:-540} ))
+# the limit a section may take: its own, cut to what is left of BUDGET_S (0: skip it)
+budget() { local left=$(( deadline - $(date +%s) )); if [ "$left" -lt 30 ]; then echo 0; elif [ "$1" -lt "$left" ]; then echo "$1"; else echo "$left"; fi; }
 out=${OUT:-bench/results}
 mkdir -p "$out" && out=$(cd "$out" && pwd)
 cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-run() { local name=$1 limit=$2; shift 2; echo "== $name"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
+run() { local name=$1 limit; limit=$(budget "$2"); shift 2
+  [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
+  echo "== $name (limit ${limit} s)"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
 # a timed run of the real trainer (train.py); its log and summary are copied to $out/<name>.*
-train_run() { local name=$1 limit=$2; shift 2; echo "== $name"; local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
+train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
+  [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
+  echo "== $name (limit ${limit} s)"; local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
   (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
   cp "$dir/metrics.jsonl" "$out/$name.metrics.jsonl" 2>/dev/null; cp "$dir/summary.json" "$out/$name.summary.json" 2>/dev/null; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
+# lease: the default chunk, Brax SAC beside it, each speed option, then the update-only variants
+sections=${sections//lease/kdac_64 sac_64 bf16_64 monotone_64 update}
 for s in $sections; do
   case $s in
     env) run env 240 env_throughput.py --envs ant,halfcheetah,walker2d --num_envs 64,1024,4096 --steps 200 ;;
