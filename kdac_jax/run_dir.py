@@ -105,8 +105,9 @@ def new_run_dir(config) -> pathlib.Path:
     compiling) is started again in place.
     """
     env = config.env.replace(":", "-")  # gym:Ant-v5 -> gym-Ant-v5
-    name = config.run_name or f"{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run_dir = pathlib.Path(config.output_dir) / name
+    name = config.run_name or f"{config.algorithm}-{env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    # resolved once ('..', symlinks) before any check: 'd/missing/../X' is d/X, the folder it names
+    run_dir = pathlib.Path(os.path.realpath(pathlib.Path(config.output_dir) / name))
     cannot = lambda err: RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}")
     try:
         entries = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else []
@@ -119,7 +120,9 @@ def new_run_dir(config) -> pathlib.Path:
         raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
                           "resume it with --resume, or pick another --run_name / --output_dir")
     foreign = [name for name in entries if name not in RUN_FILES]
-    if foreign or (entries and "config.yaml" not in entries):
+    # a stopped attempt of this package's has its config.yaml and its lock file; a folder without
+    # both (a user's own config.yaml, say) is the user's, never taken over
+    if foreign or (entries and not {"config.yaml", LOCK_FILE} <= set(entries)):
         shown = ", ".join(foreign[:5] or entries[:5]) + (", ..." if len(foreign or entries) > 5 else "")
         raise RunDirError(f"output directory {str(run_dir)!r} exists and holds files that are not a "
                           f"run ({shown}); nothing was changed: pick another --run_name / "

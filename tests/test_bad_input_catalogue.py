@@ -101,6 +101,14 @@ def user_folder(folder: pathlib.Path) -> pathlib.Path:
     return folder
 
 
+def user_config_folder(folder: pathlib.Path) -> pathlib.Path:
+    """A folder of the user's own holding only a config.yaml of theirs: it looks like a run dir
+    stopped while compiling, but has no lock file of this package's, so it is the user's."""
+    (folder / "mine").mkdir()
+    write(folder / "mine" / "config.yaml", "my: settings\n")
+    return folder
+
+
 def swapped(folder: pathlib.Path, name: str) -> pathlib.Path:
     """The finished run with its file `name` replaced by a folder, or its folder by a file."""
     path = folder / "run" / name
@@ -126,6 +134,11 @@ CASES = [
     ("output_dir_holds_user_files",
      lambda d: ["--output_dir", str(user_folder(d)), "--run_name", "mydata"],
      "mydata' exists and holds files that are not a run (notes.txt, sub); nothing was changed"),
+    ("output_dir_through_a_missing_folder_and_dot_dot",
+     lambda d: ["--output_dir", str(user_folder(d) / "missing" / ".."), "--run_name", "mydata"],
+     "mydata' exists and holds files that are not a run (notes.txt, sub); nothing was changed"),
+    ("output_dir_holds_only_a_user_config", lambda d: ["--output_dir", str(user_config_folder(d)), "--run_name", "mine"],
+     "mine' exists and holds files that are not a run (config.yaml); nothing was changed"),
     ("run_name_with_separator", ["--run_name", "../escape"],
      "run_name='../escape' is invalid: must be one plain folder name"),
     ("run_name_dot_dot", ["--run_name", ".."], "run_name='..' is invalid: must be one plain folder name"),
@@ -247,7 +260,7 @@ def check_refused(case, finished_run, tmp_path, launch):
     errors = [line for line in stderr.splitlines() if "error:" in line]
     assert len(errors) == 1 and message in errors[0], stderr
     assert snapshot(tmp_path) == before  # nothing written, nothing changed
-    assert not (tmp_path / "new").exists()
+    assert not (tmp_path / "new").exists() and not (tmp_path / "missing").exists()
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
