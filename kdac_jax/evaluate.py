@@ -209,24 +209,32 @@ def _draw_local(env: str, obs):
     return frame
 
 
+def video_writer_missing(path) -> str | None:
+    """Why a video cannot be written to `path` with what is installed (None if it can)."""
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        return f"video path {str(path)!r} must end in .gif or .mp4"
+    if importlib.util.find_spec("imageio") is None:
+        return "saving a video needs imageio: pip install -e '.[notebooks]'"
+    if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
+        return (f"video path {str(path)!r}: MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+                "a .gif needs nothing more")
+    return None
+
+
 def save_video(frames: list, path, fps: int = 20) -> pathlib.Path:
     """Writes `frames` as a GIF or an MP4 (needs imageio-ffmpeg too)."""
-    try:
-        import imageio.v2 as imageio
-    except ImportError:
-        raise ValueError("saving a video needs imageio: pip install -e '.[notebooks]'") from None
+    why = video_writer_missing(path)
+    if why:
+        raise ValueError(why)
+    import imageio.v2 as imageio
 
     path = pathlib.Path(path)
-    if path.suffix.lower() not in (".gif", ".mp4"):
-        raise ValueError(f"video path {str(path)!r} must end in .gif or .mp4")
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
         imageio.mimsave(path, frames, duration=1.0 / fps)
-        return path
-    if importlib.util.find_spec("imageio_ffmpeg") is None:
-        raise ValueError(f"video path {str(path)!r}: MP4 needs imageio-ffmpeg "
-                         "(pip install imageio-ffmpeg); a .gif needs nothing more")
-    imageio.mimsave(path, frames, fps=fps)
+    else:
+        imageio.mimsave(path, frames, fps=fps)
     return path
 
 
@@ -247,8 +255,8 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the scores as JSON")
     args = parser.parse_args(argv)
     gl_note = check_gl()
-    if args.video and not args.video.lower().endswith((".gif", ".mp4")):
-        parser.error(f"--video {args.video!r} must end in .gif or .mp4")
+    if args.video and video_writer_missing(args.video):  # before scoring, not after it
+        parser.error(f"--video: {video_writer_missing(args.video)}")
     for name in ("episodes", "video_steps"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name} {getattr(args, name)} is invalid: must be >= 1")
@@ -257,8 +265,11 @@ def main(argv=None) -> int:
                      "(the episodes of an agent run in parallel, one env each)")
     if args.seed is not None and not 0 <= args.seed < 2**63:
         parser.error(f"--seed {args.seed} is invalid: must be in [0, 2**63)")
+    from kdac_jax.run_dir import replaces_run_file
+
     for name in ("json", "video"):
-        why = getattr(args, name) and _writable_file(getattr(args, name))
+        why = getattr(args, name) and (_writable_file(getattr(args, name))
+                                       or replaces_run_file(getattr(args, name)))
         if why:
             parser.error(f"--{name} {getattr(args, name)!r} cannot be written: {why}")
     if not (pathlib.Path(args.run_dir) / "config.yaml").is_file():

@@ -89,6 +89,30 @@ def _lock_owner(lock) -> int | None:
     return pid if kind != fcntl.F_UNLCK and pid > 0 else None
 
 
+def run_holding(path) -> pathlib.Path | None:
+    """The run directory (or a sweep's setting folder) that the file `path` would lie in, if any."""
+    for folder in pathlib.Path(os.path.realpath(path)).parents:
+        if (folder / "config.yaml").is_file() and any(
+                (folder / name).exists() for name in ("metrics.jsonl", "checkpoints", LOCK_FILE,
+                                                      "summary.json", SETTING_FILE)):
+            return folder
+    return None
+
+
+def replaces_run_file(path) -> str | None:
+    """Why an output option may not write the file `path` (None if it may): it is, or lies in, one
+    of a run directory's own files and folders (its log, config, summary, checkpoints, events...).
+    New files of the user's beside them (scores.json, rollout.gif) are allowed."""
+    folder = run_holding(path)
+    if folder is None:
+        return None
+    own = pathlib.Path(os.path.realpath(path)).relative_to(folder)
+    if own.parts[0] not in RUN_FILES | {SETTING_FILE}:
+        return None
+    return (f"it is {str(own)!r} of the run directory {str(folder)!r}, which no output may "
+            "replace; pick a path outside the run's own files")
+
+
 def never_ran(run_dir) -> bool:
     """True for a dir that has nothing trained in it: no checkpoint, no complete log record, no
     summary (a run stopped while compiling or during its first chunk)."""

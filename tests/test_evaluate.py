@@ -50,7 +50,7 @@ def test_evaluate_repeats_the_logged_final_evaluation_and_films_it(two_seed_run,
 
 @pytest.mark.parametrize("args, message", [
     (["{run}", "--episodes", "0"], "--episodes 0 is invalid: must be >= 1"),
-    (["{run}", "--video", "out.avi"], "--video 'out.avi' must end in .gif or .mp4"),
+    (["{run}", "--video", "out.avi"], "--video: video path 'out.avi' must end in .gif or .mp4"),
     (["{tmp}/nothing"], "holds no run (no config.yaml)"),
     (["{run}", "--step", "7"], "checkpoint 7 in"),
     (["{run}", "--episodes", "1000000000"], "--episodes 1000000000 is invalid: must be <= 10,000"),
@@ -117,3 +117,34 @@ def test_video_of_a_sweep_root_is_refused_before_scoring_naming_a_setting_folder
     assert f"{root / 'sweep' / 'k_start=0.25_k_end=0.125'}" in proc.stderr
     assert "setting=None" not in proc.stderr and "Traceback" not in proc.stderr
     assert sorted(p.name for p in root.iterdir()) == before and not (tmp_path / "v.gif").exists()
+
+
+@pytest.mark.parametrize("option, name", [("--json", "metrics.jsonl"), ("--json", "summary.json"),
+                                          ("--json", "config.yaml"), ("--video", "checkpoints/v.gif"),
+                                          ("--json", "tb/s.json")])
+def test_no_output_option_replaces_a_file_of_the_run(two_seed_run, option, name, capsys):
+    before = {p: p.read_bytes() for p in two_seed_run.rglob("*") if p.is_file()}
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([str(two_seed_run), option, str(two_seed_run / name)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "which no output may replace" in err and repr(name) in err, err
+    assert {p: p.read_bytes() for p in two_seed_run.rglob("*") if p.is_file()} == before
+
+
+def test_a_new_file_beside_the_run_files_is_allowed():
+    from kdac_jax.run_dir import replaces_run_file
+
+    run = __import__("pathlib").Path(__file__).resolve().parent.parent / "docs/results/mjx_ant/kdac"
+    assert replaces_run_file(run / "summary.json") and replaces_run_file(run / "metrics.jsonl")
+    assert replaces_run_file(run / "scores.json") is None and replaces_run_file(run.parent / "x.png") is None
+
+
+def test_an_mp4_without_its_writer_is_refused_before_scoring(two_seed_run, tmp_path, monkeypatch, capsys):
+    real = evaluate.importlib.util.find_spec
+    monkeypatch.setattr(evaluate.importlib.util, "find_spec",
+                        lambda name, *a: None if name == "imageio_ffmpeg" else real(name, *a))
+    monkeypatch.setattr(evaluate, "score", lambda *a, **k: pytest.fail("scored before the check"))
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([str(two_seed_run), "--video", str(tmp_path / "v.mp4")])
+    assert stop.value.code == 2 and "MP4 needs imageio-ffmpeg" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
