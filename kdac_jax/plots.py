@@ -9,6 +9,8 @@ makes one group of each.
 """
 
 import argparse
+import math
+import os
 import pathlib
 import sys
 
@@ -191,6 +193,20 @@ def plot_steps_to_threshold(groups: dict, threshold: float, path,
     return _save(fig, path)
 
 
+def _unwritable_folder(out: pathlib.Path) -> str | None:
+    """Why the PNGs cannot be written into the folder `out` (None if they can; made if missing)."""
+    if out.exists() and not out.is_dir():
+        return "is a file; it must name a folder (made if missing)"
+    existing = next(p for p in (out, *out.parents) if p.exists())
+    if not existing.is_dir():
+        return f"cannot be made: {str(existing)!r} is a file"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"cannot be written: {str(existing)!r} is not writable"
+    from kdac_jax.run_dir import replaces_run_file
+
+    return replaces_run_file(out / "learning_curves.png")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m kdac_jax.plots", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -201,9 +217,18 @@ def main(argv=None):
     parser.add_argument("--threshold", type=float, default=None, help="return for steps-to-threshold")
     parser.add_argument("--out", default="plots", help="folder for the PNG files (default: plots)")
     args = parser.parse_args(argv)
-    if pathlib.Path(args.out).exists() and not pathlib.Path(args.out).is_dir():
-        parser.error(f"--out {args.out!r} is a file; it must name a folder (made if missing)")
+    if args.threshold is not None and not math.isfinite(args.threshold):
+        parser.error(f"--threshold {args.threshold} is invalid: must be a finite return")
+    why = _unwritable_folder(pathlib.Path(args.out))
+    if why:
+        parser.error(f"--out {args.out!r} {why}")
     groups = {}
+
+    def add(label, dirs, source):
+        if label in groups:  # a repeated label would replace a curve without a word
+            parser.error(f"{source}: the label {label!r} is given twice; each group needs its own")
+        groups[label] = dirs
+
     for item in args.group:
         label, _, dirs = item.partition("=")
         if not dirs:
@@ -211,7 +236,12 @@ def main(argv=None):
         missing = [d for d in dirs.split(",") if not (pathlib.Path(d) / "metrics.jsonl").is_file()]
         if missing:
             parser.error(f"no metrics.jsonl in {', '.join(missing)}")
-        groups[label] = dirs.split(",")
+        sweeps = [d for d in dirs.split(",") if list(pathlib.Path(d).glob("sweep/*/metrics.jsonl"))]
+        if sweeps:  # its own log holds every setting's keys under <setting>/, no plain curve
+            parser.error(f"--group {label}: {', '.join(sweeps)} is a sweep's run directory; plot it "
+                         f"with --sweep {sweeps[0]} (one curve per setting), or name one setting's "
+                         "folder (sweep/<setting>)")
+        add(label, dirs.split(","), f"--group {item!r}")
     several = len(args.sweep) > 1
     for sweep_dir in args.sweep:
         settings = sorted(p.parent for p in pathlib.Path(sweep_dir).glob("sweep/*/metrics.jsonl"))
@@ -219,7 +249,8 @@ def main(argv=None):
             parser.error(f"--sweep {sweep_dir!r}: no sweep/<setting>/metrics.jsonl there")
         # with several sweeps a setting's name is prefixed by its sweep's, so equal names stay apart
         name = lambda setting: f"{pathlib.Path(sweep_dir).name}/{setting.name}" if several else setting.name
-        groups.update({name(setting): [str(setting)] for setting in settings})
+        for setting in settings:
+            add(name(setting), [str(setting)], f"--sweep {sweep_dir!r}")
     if not groups:
         parser.error("give at least one --group or --sweep")
     out = pathlib.Path(args.out)

@@ -1,6 +1,9 @@
 import collections
+import contextlib
 import os
+import pathlib
 import shutil
+import subprocess
 import sys
 import tempfile
 import warnings
@@ -109,3 +112,21 @@ def np_target(q_sa, q_s_mc, q_next_mc, reward, discount, eta):
     b_s = np_boltzmann(np.sort(q_s_mc, -1), eta, 1)
     b_n = np_boltzmann(np.sort(q_next_mc, -1), eta, 1)
     return np.sort(q_sa, -1) - b_s + reward[:, None] + discount[:, None] * b_n
+
+
+@contextlib.contextmanager
+def small_filesystem(path, size: str = "1m", read_only: bool = False):
+    """A real tmpfs of `size` mounted at `path` (read-only if asked), unmounted after; the test is
+    skipped with the reason where this machine allows no mount (not root, no CAP_SYS_ADMIN)."""
+    import pytest
+
+    os.makedirs(path, exist_ok=True)
+    options = f"size={size}" + (",ro" if read_only else "")
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)],
+                          capture_output=True, text=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {made.stderr.strip() or made.returncode}")
+    try:
+        yield pathlib.Path(path)
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)

@@ -8,6 +8,8 @@ import numpy as np
 
 from kdac_jax import plots
 
+from conftest import small_filesystem
+
 
 def fake_run(folder, curves: dict[int, list]):
     """A run directory whose metrics.jsonl has eval records at steps 100, 200, ... per seed."""
@@ -141,3 +143,37 @@ def test_a_sparse_q_bias_curve_says_where_the_rest_are(tmp_path):
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
     assert plots.sparse_note([run], "eval/q_bias") == "; at 2 of 4 evaluations, the others unmeasurable"
     assert plots.sparse_note([run], "eval/episode_return") == ""
+
+
+def _refused(args, capsys) -> str:
+    import pytest
+
+    with pytest.raises(SystemExit) as stop:
+        plots.main(args)
+    assert stop.value.code == 2
+    return capsys.readouterr().err
+
+
+def test_no_curve_is_silently_dropped_and_bad_outputs_are_refused_up_front(tmp_path, capsys):
+    a, b = fake_run(tmp_path / "a", {0: [1, 2, 3]}), fake_run(tmp_path / "b", {0: [4, 5, 6]})
+    out = ["--out", str(tmp_path / "p")]
+    assert "the label 'A' is given twice" in _refused(["--group", f"A={a}", "--group", f"A={b}", *out], capsys)
+    fake_run(tmp_path / "s" / "sweep" / "eta=1", {0: [1, 2, 3]})
+    (tmp_path / "s" / "metrics.jsonl").write_text((a / "metrics.jsonl").read_text())
+    err = _refused(["--group", f"S={tmp_path / 's'}", *out], capsys)
+    assert "is a sweep's run directory; plot it with --sweep" in err
+    assert "the label 's/eta=1' is given twice" in _refused(
+        ["--sweep", str(tmp_path / "s"), "--sweep", str(tmp_path / "s"), *out], capsys)
+    assert "--threshold nan is invalid: must be a finite return" in _refused(
+        ["--group", f"A={a}", "--threshold", "nan", *out], capsys)
+    (a / "config.yaml").write_text("env: point_mass\n")  # a is now a run dir: its tb/ is the run's
+    assert "which no output may replace" in _refused(["--group", f"A={a}", "--out", str(a / "tb")], capsys)
+    assert not (tmp_path / "p").exists() and not (a / "tb").exists()
+
+
+def test_a_read_only_out_folder_is_refused_up_front(tmp_path, capsys):
+    a = fake_run(tmp_path / "a", {0: [1, 2, 3]})
+    with small_filesystem(tmp_path / "ro", read_only=True) as locked:
+        err = _refused(["--group", f"A={a}", "--out", str(locked / "p")], capsys)
+        assert f"--out '{locked / 'p'}' cannot be written: {str(locked)!r} is not writable" in err, err
+        assert "Traceback" not in err
