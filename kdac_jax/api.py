@@ -9,6 +9,7 @@
 
 import dataclasses
 import json
+import os
 import pathlib
 
 from kdac_jax import config as config_lib
@@ -66,16 +67,54 @@ def free_memory(device) -> tuple[int, str]:
 
 
 def host_available_memory() -> int:
-    """MemAvailable of /proc/meminfo (free pages of physical memory where there is none)."""
+    """What this process may still allocate on the host: MemAvailable of /proc/meminfo (free pages
+    of physical memory where there is none), or less where a cgroup limits it (a container's or a
+    batch job's memory limit: `docker --memory`, SLURM `--mem`)."""
+    available = None
     try:
         for line in pathlib.Path("/proc/meminfo").read_text().splitlines():
             if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
+                available = int(line.split()[1]) * 1024
     except OSError:
         pass
-    import os
+    if available is None:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    limited = cgroup_available_memory()
+    return available if limited is None else min(available, limited)
 
-    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+def cgroup_available_memory(proc_cgroup="/proc/self/cgroup", mount="/sys/fs/cgroup") -> int | None:
+    """Memory left under this process's cgroup memory limits (v2 `memory.max` less
+    `memory.current`, v1 `memory.limit_in_bytes` less `memory.usage_in_bytes`), the tightest over
+    its cgroup and every ancestor; None where no limit applies or none can be read."""
+    def number(path):
+        try:
+            return int(path.read_text().split()[0])
+        except (OSError, ValueError, IndexError):  # "max": no limit
+            return None
+
+    try:
+        lines = pathlib.Path(proc_cgroup).read_text().splitlines()
+    except OSError:
+        return None
+    left = []
+    for line in lines:
+        _, controllers, path = line.split(":", 2)
+        if controllers == "":
+            roots, files = (pathlib.Path(mount), pathlib.Path(mount) / "unified"), ("memory.max", "memory.current")
+        elif "memory" in controllers.split(","):
+            roots, files = (pathlib.Path(mount) / "memory",), ("memory.limit_in_bytes", "memory.usage_in_bytes")
+        else:
+            continue
+        for root in roots:
+            folder = root / path.lstrip("/")
+            for level in (folder, *folder.parents):
+                limit, usage = number(level / files[0]), number(level / files[1])
+                if limit is not None and usage is not None and limit < 2**60:  # v1's "no limit" is ~2**63
+                    left.append(max(limit - usage, 0))
+                if level == root:
+                    break
+    return min(left) if left else None
 
 
 def check_buffer_fits(config: config_lib.KDACConfig, num_devices: int) -> None:
@@ -123,6 +162,7 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     Raises `config.ConfigError`, `run_dir.RunDirError` or `checkpoint.CheckpointError` for bad
     input, before anything is compiled or written; `runner.NonFiniteError` when training diverges.
     """
+    _check_train_arguments(config, run_dir, progress_fn)
     from kdac_jax import runner  # heavy (jax, brax): imported on first use
 
     if resume:
@@ -147,10 +187,35 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     return runner.train(config, run_dir, progress=progress, on_record=progress_fn)
 
 
+def _check_train_arguments(config, run_dir, progress_fn) -> None:
+    """`train`'s arguments, checked before anything is imported, compiled or written."""
+    if not (config is None or isinstance(config, (dict, config_lib.KDACConfig))):
+        raise config_lib.ConfigError(f"config={config!r} is invalid: must be a dict of config "
+                                     "fields, a KDACConfig or None")
+    if run_dir is not None:
+        if not isinstance(run_dir, (str, os.PathLike)):
+            raise config_lib.ConfigError(f"run_dir={run_dir!r} is invalid: must be a path (str or "
+                                         "pathlib.Path) or None")
+        if pathlib.Path(run_dir).name in ("", ".", ".."):
+            raise config_lib.ConfigError(f"run_dir={str(run_dir)!r} is invalid: it must name the "
+                                         "run's own folder (e.g. 'runs/pm')")
+    if progress_fn is not None and not callable(progress_fn):
+        raise config_lib.ConfigError(f"progress_fn={progress_fn!r} is invalid: must be a function "
+                                     "of one log record, or None")
+
+
 def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     """A jitted deterministic policy `obs -> action` from a run's checkpoint (the newest unless
     `step`), and the run's config; see `kdac_jax.checkpoint.load_policy`. A sweep's setting
     folder (<run dir>/sweep/<setting>) loads that setting's agent from the sweep's checkpoint."""
+    if not isinstance(run_dir, (str, os.PathLike)):
+        raise config_lib.ConfigError(f"run_dir={run_dir!r} is invalid: must be a path (str or "
+                                     "pathlib.Path)")
+    if step is not None and (not isinstance(step, int) or isinstance(step, bool)):
+        raise config_lib.ConfigError(f"step={step!r} is invalid: must be an int or None")
+    if not isinstance(seed_index, int) or isinstance(seed_index, bool):
+        raise config_lib.ConfigError(f"seed_index={seed_index!r} is invalid: must be an int "
+                                     "(the agent's index among the run's seeds)")
     from kdac_jax import checkpoint
     from kdac_jax import run_dir as run_dir_lib
 

@@ -6,6 +6,8 @@ mid-save leaves nothing that `latest_step` would pick up; the previous checkpoin
 
 import contextlib
 import pathlib
+import re
+import warnings
 
 import jax
 import numpy as np
@@ -25,11 +27,45 @@ def checkpoint_dir(run_dir) -> pathlib.Path:
     return pathlib.Path(run_dir).resolve() / "checkpoints"
 
 
-def _manager(run_dir, keep: int | None = None, read_only: bool = False) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only,
-                                           enable_async_checkpointing=False, read_only=read_only,
-                                           cleanup_tmp_directories=not read_only)
-    return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options)
+@contextlib.contextmanager
+def _quiet(level=absl_logging.ERROR):
+    """Orbax without its chatter: absl lines under `level` ("Given directory is read only" for a
+    reader, "read_only=True, setting save_interval_steps=0") and its UserWarning that it reads
+    each array's sharding from the file. What goes wrong still raises."""
+    before = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(min(before, level))  # absl's verbosity: lower is quieter
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
+            yield
+    finally:
+        absl_logging.set_verbosity(before)
+
+
+def _manager(run_dir, keep: int | None = None, read_only: bool = True) -> ocp.CheckpointManager:
+    with _quiet():
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only,
+                                               enable_async_checkpointing=False, read_only=read_only,
+                                               cleanup_tmp_directories=not read_only)
+        return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options)
+
+
+@contextlib.contextmanager
+def _opened(run_dir):
+    """A read-only Orbax CheckpointManager of the run's checkpoints, quiet, closed after."""
+    manager = _manager(run_dir)
+    try:
+        with _quiet():
+            yield manager
+    finally:
+        manager.close()
+
+
+def _reason(err: BaseException) -> str:
+    """One line of an Orbax / TensorStore error: its first line without the spec dump."""
+    text = next((line for line in str(err).splitlines() if line.strip()), type(err).__name__)
+    text = re.sub(r"\s*\[(source locations|tensorstore_spec)=.*$", "", text)
+    return text if len(text) <= 300 else text[:300] + " ..."
 
 
 def _saved_tree(carry, with_buffer: bool):
@@ -50,41 +86,38 @@ class Checkpointer:
 
     def __init__(self, run_dir, config):
         self.config = config
-        self._manager = _manager(run_dir, keep=config.keep_checkpoints)
+        self._manager = _manager(run_dir, keep=config.keep_checkpoints, read_only=False)
 
     def save(self, carry) -> int:
         step = int(np.max(carry.env_steps))  # the same for every seed
         tree = _saved_tree(carry, self.config.checkpoint_buffer)
-        self._manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(tree),
-            config=ocp.args.JsonSave(config_lib.to_dict(self.config))), force=True)
-        self._manager.wait_until_finished()
+        with _quiet():
+            self._manager.save(step, args=ocp.args.Composite(
+                state=ocp.args.StandardSave(tree),
+                config=ocp.args.JsonSave(config_lib.to_dict(self.config))), force=True)
+            self._manager.wait_until_finished()
         return step
 
     def close(self):
-        self._manager.close()
+        with _quiet():
+            self._manager.close()
 
 
 def latest_step(run_dir) -> int | None:
     if not checkpoint_dir(run_dir).is_dir():
         return None
-    manager = _manager(run_dir, read_only=True)
-    try:
+    with _opened(run_dir) as manager:
         return manager.latest_step()
-    finally:
-        manager.close()
 
 
 def load_config(run_dir, step: int | None = None) -> config_lib.KDACConfig:
     """The config saved with a checkpoint (the latest unless `step` is given)."""
     step = require_step(run_dir, step)
-    manager = _manager(run_dir, read_only=True)
     try:
-        saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        with _opened(run_dir) as manager:
+            saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
     except Exception as err:  # orbax raises many types for unreadable files
-        raise CheckpointError(f"checkpoint {step} in {run_dir} is unreadable: {err}") from None
-    finally:
-        manager.close()
+        raise CheckpointError(f"checkpoint {step} in {run_dir} is unreadable: {_reason(err)}") from None
     return config_lib.from_dict(saved["config"])
 
 
@@ -105,14 +138,12 @@ def restore(run_dir, template_carry, config, step: int | None = None):
     step = require_step(run_dir, step)
     tree = _saved_tree(template_carry, config.checkpoint_buffer)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
-    manager = _manager(run_dir, read_only=True)
     try:
-        restored = manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract)))["state"]
+        with _opened(run_dir) as manager:
+            restored = manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract)))["state"]
     except Exception as err:
-        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
-    finally:
-        manager.close()
+        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {_reason(err)}") from None
     return _fill_from_template(restored, template_carry)
 
 
@@ -121,29 +152,16 @@ def restore_newest(run_dir, template_carry, config):
     `skipped` lists (step, reason) of the newer ones that could not be restored. CheckpointError
     when none can."""
     require_step(run_dir, None)
-    manager = _manager(run_dir, read_only=True)
-    try:
+    with _opened(run_dir) as manager:
         steps = sorted(manager.all_steps(), reverse=True)
-    finally:
-        manager.close()
     skipped = []
     for step in steps:
         try:
-            with _quiet_absl():  # Orbax logs each failure as ERROR lines; the reason is kept here
+            with _quiet(absl_logging.FATAL):  # Orbax logs each failure as ERROR lines; the reason is kept here
                 return restore(run_dir, template_carry, config, step), step, skipped
         except CheckpointError as err:
             skipped.append((step, str(err)))
     raise CheckpointError("no checkpoint can be restored: " + "; ".join(reason for _, reason in skipped))
-
-
-@contextlib.contextmanager
-def _quiet_absl():
-    level = absl_logging.get_verbosity()
-    absl_logging.set_verbosity(absl_logging.FATAL)
-    try:
-        yield
-    finally:
-        absl_logging.set_verbosity(level)
 
 
 def require_step(run_dir, step: int | None) -> int:
@@ -160,14 +178,12 @@ def restore_part(run_dir, step: int, template: dict) -> dict:
     """The parts of the carry saved at `step` that `template` names (nested dicts of arrays or
     shapes, e.g. {"train_state": {"actor_params": ...}}): nothing else is read."""
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    manager = _manager(run_dir, read_only=True)
     try:
-        return manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
-            item=abstract, partial_restore=True)))["state"]
+        with _opened(run_dir) as manager:
+            return manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+                item=abstract, partial_restore=True)))["state"]
     except Exception as err:
-        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {err}") from None
-    finally:
-        manager.close()
+        raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {_reason(err)}") from None
 
 
 def load_policy(run_dir, step: int | None = None, seed_index: int = 0, setting: str | None = None):

@@ -530,7 +530,15 @@ def parse_value(name: str, text: str):
 
 
 def _coerce(name: str, value):
+    """`value` as field `name`'s type where that is exact, as the CLI and YAML give it: a numpy
+    scalar as its Python value, an integral float for an int (1e6), a list for a tuple of ints."""
     hint = typing.get_type_hints(KDACConfig)[name]
+    if type(value).__module__ == "numpy" and getattr(value, "shape", None) == ():
+        value = value.item()
+    if isinstance(value, (list, tuple)):
+        value = [v.item() if type(v).__module__ == "numpy" and getattr(v, "shape", None) == () else v
+                 for v in value]
+        value = [int(v) if isinstance(v, float) and v.is_integer() else v for v in value]
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if hint is int and isinstance(value, float) and value.is_integer():  # 1e6
@@ -596,6 +604,12 @@ def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
     if unknown:
         raise ConfigError(f"unknown config fields {unknown}; known fields: {', '.join(field_names())}")
     from_file = load_yaml(config_file) if config_file else {}
+    for name in ("env", "algorithm"):  # they pick the presets, so they are checked first
+        given = {**from_file, **overrides}
+        if name in given and not (isinstance(given[name], str) and given[name]):
+            raise ConfigError(f"{name}={given[name]!r} is invalid: must be a name (a non-empty str)")
+    overrides = {k: _coerce(k, v) for k, v in overrides.items()}
+    from_file = {k: _coerce(k, v) for k, v in from_file.items()}
     env = overrides.get("env", from_file.get("env", KDACConfig.env))
     if env in PRESET_ENVS and not preset_path(env).is_file():
         raise ConfigError(f"env={env!r}: its preset {str(preset_path(env))!r} is missing "
@@ -605,7 +619,7 @@ def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
     algorithm_preset = CONFIG_DIR / "algorithms" / f"{algorithm}.yaml"
     from_algorithm = load_yaml(algorithm_preset) if algorithm_preset.is_file() else {}
     values = {**from_preset, **from_algorithm, **from_file, **overrides}
-    return KDACConfig(**values).validate()
+    return KDACConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
 
 
 def to_dict(config: KDACConfig) -> dict:

@@ -6,6 +6,7 @@ here the transition keeps the true s' and finished environments get a fresh rand
 
 import contextlib
 import io
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -110,7 +111,9 @@ def make_env(name: str, backend: str = "mjx") -> Env:
         return LOCAL_ENVS[name]()
     if name not in brax_envs._envs:
         raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}")
-    return brax_envs.get_environment(name, backend=backend)
+    with warnings.catch_warnings():  # brax's loader says brax itself is unmaintained; we use MJX
+        warnings.filterwarnings("ignore", message="Brax System, piplines and environments are not")
+        return brax_envs.get_environment(name, backend=backend)
 
 
 def check_env_name(name: str) -> None:

@@ -144,6 +144,7 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
                 os.replace(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
                 _say(f"warning: {reason}; moved it to {moved}, resuming from checkpoint {step}")
             earlier = _keep_resumed_log(run_dir, int(np.max(carry.env_steps)))
+            _say(f"resuming from the checkpoint at env step {step:,} of {config.end_env_steps:,}")
         from_steps = int(np.max(carry.env_steps)) if resume else config.warmup_env_steps * config.num_envs
         lengths = config.chunk_lengths(from_steps)
         seconds = pacing.seconds_per_env_step(config, trainer.venv.obs_size, trainer.venv.action_size,
@@ -191,17 +192,19 @@ def _measured_line(config, ready: _Ready, seconds: float, steps_left: int) -> st
 
 class _Sinks:
     """Where each chunk's record goes: the run's metrics.jsonl (and tb/), a sweep's per-setting
-    logs, the caller's `on_record`, and the progress bar or one plain line per chunk."""
+    logs, and the progress bar or one plain line per chunk."""
 
-    def __init__(self, config, run_dir, ready: _Ready, progress: bool, on_record):
-        self.config, self.run_dir, self.on_record = config, run_dir, on_record
+    def __init__(self, config, run_dir, ready: _Ready, progress: bool):
+        self.config, self.run_dir = config, run_dir
         sweep = config.is_sweep
         self.log = MetricsLog(run_dir, tensorboard=not sweep)  # a sweep's settings have their own tb/
         self.settings = SettingLogs(run_dir, config, ready.earlier, ready.resumed) if sweep else None
         self.wandb = (WandbLog(run_dir, config.wandb_project, config_lib.to_dict(config))
                       if config.wandb_project else None)
         self.start_steps = int(np.max(ready.carry.env_steps))
-        self.loop_start, self.last_eval = time.time(), None
+        # a resume shows the last evaluation it resumed after, not "-"
+        self.last_eval = next((_eval_text(r) for r in reversed(ready.earlier) if _eval_text(r)), None)
+        self.loop_start, self.shown_steps, self.segment_compile_s = time.time(), 0, ready.compile_s
         self.bar = tqdm(total=config.end_env_steps, initial=self.start_steps, unit="step",
                         dynamic_ncols=True, desc=run_dir.name,
                         disable=not (progress and sys.stderr.isatty()))
@@ -212,24 +215,36 @@ class _Sinks:
             self.settings.write(env_steps, metrics)
         if self.wandb is not None:
             self.wandb.write(record)
-        if self.on_record is not None:
-            self.on_record(record)
         self.last_eval = _eval_text(metrics) or self.last_eval
         if self.bar.disable:
             rate = (env_steps - self.start_steps) / (time.time() - self.loop_start)
             _say(_progress_line(self.run_dir.name, env_steps, self.config.end_env_steps, metrics,
                                 self.last_eval, rate, self.config.num_members))
-        self.bar.update(steps_done)
+        self.bar.update(steps_done - self.shown_steps)
+        self.shown_steps = 0
         self.bar.set_postfix(sps=f"{metrics['training/sps']:.0f}",
                              ups=f"{metrics['training/updates_per_s']:.0f}",
                              eval=self.last_eval or "-")
         return record
+
+    def piece(self, env_steps: int, steps_done: int) -> None:
+        """A piece of a chunk done on a slow device (a chunk of many pieces can take hours): the bar
+        moves, or one line says how far the run is, its rate and ETA, so it never looks hung."""
+        self.shown_steps += steps_done
+        self.bar.update(steps_done)
+        if self.bar.disable:
+            rate = (env_steps - self.start_steps) / max(time.time() - self.loop_start, 1e-9)
+            left = (self.config.end_env_steps - env_steps) / rate if rate > 0 else float("nan")
+            _say(f"{self.run_dir.name}: piece done, {env_steps:,}/{self.config.end_env_steps:,} env "
+                 f"steps, {rate * self.config.num_members:,.1f} steps/s, next log record at "
+                 f"{self.next_record:,}, ETA {_duration(left)}")
 
     def summary(self, records: list[dict], env_steps: int, ended: str) -> dict:
         """The run's summary, written with each setting's however the run ended (`ended`), once it
         has anything to summarise (a log record): the run dir then says what happened."""
         finished = env_steps >= self.config.end_env_steps
         summary = summarize(self.run_dir, records, env_steps, finished, ended)
+        summary["segment_compile_s"] = self.segment_compile_s  # this segment's; compile_s is the run's
         if records:
             if self.settings is not None:
                 summary["settings"] = self.settings.summaries(records, env_steps, finished, ended)
@@ -262,7 +277,7 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
     stop.training = True
     stop.unit = "piece" if ready.piece < config.chunk_env_steps else "chunk"
     checkpointer = checkpoint.Checkpointer(run_dir, config)
-    sinks = _Sinks(config, run_dir, ready, progress, on_record)
+    sinks = _Sinks(config, run_dir, ready, progress)
     carry, earlier, end_steps = ready.carry, ready.earlier, config.end_env_steps
     env_steps = int(np.max(carry.env_steps))
     saved_at = env_steps if ready.resumed else None  # env step of the newest checkpoint on disk
@@ -276,14 +291,17 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
             if (max_chunks is not None and len(records) - len(earlier) >= max_chunks) or stop.signum:
                 break
             t, parts = time.time(), []
+            sinks.next_record = env_steps + length * config.num_envs
             for n in pacing.pieces(length, ready.piece):  # a stop waits for one piece, not the chunk
                 piece_start = time.time()
                 carry, part = ready.chunks[n](carry)
                 parts.append((n, jax.device_get(part)))
-                if measured is None and ready.piece < config.chunk_env_steps:
-                    measured = (time.time() - piece_start) / n
-                    steps_left = (end_steps - int(np.max(part["env_steps"]))) // config.num_envs
-                    _say(_measured_line(config, ready, measured, steps_left))
+                if ready.piece < config.chunk_env_steps:  # chunks of several pieces: each is reported
+                    done_steps = int(np.max(parts[-1][1]["env_steps"]))
+                    if measured is None:
+                        measured = (time.time() - piece_start) / n
+                        _say(_measured_line(config, ready, measured, (end_steps - done_steps) // config.num_envs))
+                    sinks.piece(done_steps, n * config.num_envs)
                 if stop.signum:
                     break
             length = sum(n for n, _ in parts)
@@ -303,6 +321,8 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
             metrics["training/compile_s"] = compile_offset + ready.compile_s
             metrics["wall_s"] = wall_offset + time.time() - start
             records.append(sinks.record(env_steps, env_steps - before, metrics))
+            if on_record is not None:  # the caller's, once the record is on disk and in `records`
+                on_record(records[-1])
             if _crossed(before, env_steps, config.checkpoint_every) or env_steps >= end_steps:
                 saved_at = checkpointer.save(carry)
                 stop.saved = True
@@ -314,6 +334,9 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
                           f"{_kept(saved_at)}") from err
     except NonFiniteError as err:
         _try_summary(sinks, records, env_steps, f"diverged: {err}")
+        raise
+    except Exception as err:  # e.g. the caller's on_record raised: the run dir still says what ran
+        _try_summary(sinks, records, env_steps, f"failed: {type(err).__name__}: {err}")
         raise
     finally:
         sinks.close()
@@ -452,6 +475,9 @@ def final_line(summary: dict) -> str:
                             for label, s in summary["settings"].items())
     else:
         returns = shown(summary["eval/episode_return"])
-    return (f"done: {summary['env_steps']} env steps in {summary['wall_s']:.1f} s "
-            f"(compile and warmup {summary['compile_s']:.1f} s), final eval return "
-            f"{returns}, run dir {summary['run_dir']}")
+    segment = summary.get("segment_compile_s")
+    resumed = segment is not None and abs(segment - summary["compile_s"]) > 0.05
+    compiled = (f"compile and warmup {summary['compile_s']:.1f} s in all segments, {segment:.1f} s in "
+                "this one" if resumed else f"compile and warmup {summary['compile_s']:.1f} s")
+    return (f"done: {summary['env_steps']} env steps in {summary['wall_s']:.1f} s ({compiled}), "
+            f"final eval return {returns}, run dir {summary['run_dir']}")

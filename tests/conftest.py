@@ -130,3 +130,34 @@ def small_filesystem(path, size: str = "1m", read_only: bool = False):
         yield pathlib.Path(path)
     finally:
         subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+@contextlib.contextmanager
+def memory_cgroup(limit_bytes: int):
+    """A real child memory cgroup of this process's own, limited to `limit_bytes` (v1 or v2):
+    yields a `preexec_fn` that moves a subprocess into it; removed after. The test is skipped with
+    the reason where this machine lets no cgroup be made (not root, a read-only cgroupfs)."""
+    import pytest
+
+    for line in pathlib.Path("/proc/self/cgroup").read_text().splitlines():
+        _, controllers, path = line.split(":", 2)
+        if controllers == "" and pathlib.Path("/sys/fs/cgroup/cgroup.controllers").is_file():
+            root, limit_file = pathlib.Path("/sys/fs/cgroup"), "memory.max"
+        elif "memory" in controllers.split(","):
+            root, limit_file = pathlib.Path("/sys/fs/cgroup/memory"), "memory.limit_in_bytes"
+        else:
+            continue
+        group = root / path.lstrip("/") / f"kdac-test-{os.getpid()}"
+        try:
+            group.mkdir()
+            (group / limit_file).write_text(str(limit_bytes))
+        except OSError as err:
+            if group.is_dir():
+                group.rmdir()
+            pytest.skip(f"cannot make a memory cgroup here: {err}")
+        try:
+            yield lambda: (group / "cgroup.procs").write_text(str(os.getpid()))
+        finally:
+            group.rmdir()
+        return
+    pytest.skip("this process has no memory cgroup controller")

@@ -21,7 +21,7 @@ SMALL = {**TINY, "total_steps": 1000, "actor_hidden": (16,), "critic_hidden": (1
          "num_quantiles": 4, "mc_samples": 2, "update_ratio": 0.25, "eval_every": 400}
 
 
-def test_train_resume_and_load_policy_from_python(tmp_path):
+def test_train_resume_and_load_policy_from_python(tmp_path, capfd):
     seen = []
     summary = kdac_jax.train(SMALL, run_dir=tmp_path / "api", progress=False, progress_fn=seen.append)
     run_dir = tmp_path / "api"
@@ -37,7 +37,10 @@ def test_train_resume_and_load_policy_from_python(tmp_path):
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert checkpoint.latest_step(run_dir) == 1400
+    capfd.readouterr()
     policy, config = kdac_jax.load_policy(run_dir)
+    # no third-party chatter: absl's "Given directory is read only", Orbax's sharding UserWarning
+    assert capfd.readouterr().err == ""
     assert config.total_steps == 1400 and config == kdac_jax.make_config({**SMALL, "total_steps": 1400,
                                                                          "output_dir": str(tmp_path),
                                                                          "run_name": "api"})
@@ -96,3 +99,42 @@ def test_a_replay_buffer_too_large_for_the_device_or_the_host_is_refused(monkeyp
     with pytest.raises(ConfigError, match=r"but the host \(where each checkpoint copies it\) has .* or set checkpoint_buffer=false\)"):
         api.check_buffer_fits(config, 1)
     api.check_buffer_fits(dataclasses.replace(config, checkpoint_buffer=False).validate(), 1)
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda d: kdac_jax.train(42), "config=42 is invalid: must be a dict of config fields"),
+    (lambda d: kdac_jax.train(SMALL, run_dir=123), "run_dir=123 is invalid: must be a path"),
+    (lambda d: kdac_jax.train(SMALL, run_dir="."), "run_dir='.' is invalid: it must name the run's own folder"),
+    (lambda d: kdac_jax.train(SMALL, run_dir=""), "run_dir='' is invalid: it must name the run's own folder"),
+    (lambda d: kdac_jax.train(SMALL, run_dir=d / "x", progress_fn=5), "progress_fn=5 is invalid"),
+    (lambda d: kdac_jax.load_policy(d, seed_index=0.5), "seed_index=0.5 is invalid: must be an int"),
+    (lambda d: kdac_jax.load_policy(d, seed_index="1"), "seed_index='1' is invalid: must be an int"),
+    (lambda d: kdac_jax.load_policy(123), "run_dir=123 is invalid: must be a path"),
+    (lambda d: kdac_jax.make_config({"env": None}), "env=None is invalid: must be a name"),
+    (lambda d: kdac_jax.make_config({"algorithm": 3}), "algorithm=3 is invalid: must be a name"),
+])
+def test_bad_api_arguments_are_config_errors_naming_the_value(tmp_path, monkeypatch, call, message):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as err:
+        call(tmp_path)
+    assert message in str(err.value)
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_the_api_takes_what_the_cli_and_yaml_take():
+    config = kdac_jax.make_config({"actor_hidden": [64, 64], "total_steps": 2e6,
+                                   "num_envs": np.int64(8), "eta": np.float32(0.5),
+                                   "critic_hidden": [np.int64(32)]})
+    assert config.actor_hidden == (64, 64) and config.total_steps == 2_000_000
+    assert config.num_envs == 8 and type(config.num_envs) is int and config.eta == 0.5
+    assert config.critic_hidden == (32,) and type(config.critic_hidden[0]) is int
+
+
+def test_a_progress_fn_that_raises_stops_the_run_and_its_summary_says_why(tmp_path):
+    def broken(record):
+        raise RuntimeError("my callback broke")
+
+    with pytest.raises(RuntimeError, match="my callback broke"):
+        kdac_jax.train(SMALL, run_dir=tmp_path / "run", progress=False, progress_fn=broken)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["ended"] == "failed: RuntimeError: my callback broke" and not summary["finished"]

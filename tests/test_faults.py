@@ -18,7 +18,7 @@ from kdac_jax import checkpoint, cli, runner
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import make_train
 
-from conftest import cli_flags, tiny_config
+from conftest import cli_flags, memory_cgroup, small_filesystem, tiny_config
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -157,3 +157,15 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
     timing = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
     strip = lambda rs: [{k: v for k, v in r.items() if k not in timing} for r in rs]
     assert strip(read_metrics(run_dir)) == strip(read_metrics(reference_dir))
+
+
+def test_a_cgroup_memory_limit_refuses_a_buffer_that_the_host_could_hold(tmp_path):
+    """Under a 3 GiB cgroup (a container's or a batch job's --mem), a 4.5 GiB replay buffer is
+    refused before anything is allocated, where the host's free memory alone would pass it."""
+    with memory_cgroup(3 * 2**30) as enter:
+        proc = subprocess.run([sys.executable, "train.py", *cli_flags(buffer_size=150_000_000),
+                               "--output_dir", str(tmp_path)], cwd=pathlib.Path(__file__).parent.parent,
+                              preexec_fn=enter, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "buffer_size=150,000,000 is too large here" in proc.stderr and "Traceback" not in proc.stderr
+    assert not list(tmp_path.iterdir())

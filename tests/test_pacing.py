@@ -120,6 +120,9 @@ def test_a_run_in_pieces_logs_what_whole_chunks_log(tmp_path, capsys):
     assert "is slow for these sizes: about 3.0 s per vectorised step of 4 envs x 2 updates, 2 agents" in err
     assert "trains in pieces of 10 vectorised steps" in err and "measured: " in err
     assert "pieced: 400/1,400 env steps, " in err and " steps/s over 2 agents, " in err
+    # every piece says the run is alive, before the chunk's record: steps, rate, next record, ETA
+    assert "pieced: piece done, 240/1,400 env steps, " in err and ", next log record at 400, ETA " in err
+    assert err.count("pieced: piece done, ") == 30 and err.count("whole: piece done") == 0
     assert whole_calls == 6 and pieced_calls == 5 * whole_calls  # 5 pieces of 10 a chunk of 50
     whole, pieced = read_metrics(whole_dir), read_metrics(pieced_dir)
     assert [r["env_steps"] for r in whole] == [r["env_steps"] for r in pieced]
@@ -143,6 +146,7 @@ def test_a_stop_is_honoured_after_the_piece_in_flight_and_the_resume_is_exact(tm
     run_dir = tmp_path / "cut"
     assert checkpoint.latest_step(run_dir) == 200 + 4 * (50 + 20)  # not the 1,000 of the chunk's end
     _run(tmp_path, "cut", seconds=PIECED, resume=True)
+    assert "resuming from the checkpoint at env step 480 of 1,400" in capsys.readouterr().err
     cut, full = read_metrics(run_dir), read_metrics(reference)
     assert [r["env_steps"] for r in cut] == [400, 480, *[r["env_steps"] for r in full[1:]]]
     for a, b in zip(full[2:], cut[3:]):  # after the record the resume completed, the same records

@@ -115,6 +115,13 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     # times add up over both segments
     assert summary["wall_s"] > first["wall_s"] and summary["compile_s"] > first["compile_s"]
     assert all(b["wall_s"] > a["wall_s"] for a, b in zip(records, records[1:]))
+    # it says where it resumed, shows the evaluation it resumed after, and both compile times
+    assert "resuming from the checkpoint at env step 1,132 of 1,500" in proc.stderr
+    first_line = next(line for line in proc.stderr.splitlines() if line.startswith("run: "))
+    assert f"last eval {first['eval/episode_return']:.1f}" in first_line, first_line
+    assert (f"compile and warmup {summary['compile_s']:.1f} s in all segments, "
+            f"{summary['segment_compile_s']:.1f} s in this one") in proc.stdout
+    assert 0 < summary["segment_compile_s"] < summary["compile_s"]
 
 
 def test_signal_while_compiling_exits_cleanly_and_the_dir_starts_again(tmp_path):
