@@ -1,4 +1,5 @@
-"""Train KDAC: `python train.py --env ant --num_envs 64` (see `python train.py --help`)."""
+"""Train KDAC (or a baseline, `--algorithm`): `python train.py --env ant --num_envs 64`
+(see `python train.py --help`)."""
 
 import os
 import signal
@@ -6,7 +7,7 @@ import sys
 
 
 def _stop_at_once(signum, frame):
-    """Ctrl-C or SIGTERM while starting up: nothing is trained or half-written yet (files are
+    """Ctrl-C, SIGTERM or SIGHUP while starting up: nothing is trained or half-written yet (files are
     written atomically), and a KeyboardInterrupt raised inside a C extension's import turns into an
     ImportError or an abort, so the process ends at once. Training installs its own handlers."""
     print("interrupted while starting up", file=sys.stderr, flush=True)
@@ -14,7 +15,7 @@ def _stop_at_once(signum, frame):
 
 
 if __name__ == "__main__":
-    for startup_signal in (signal.SIGINT, signal.SIGTERM):
+    for startup_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(startup_signal, _stop_at_once)
     from kdac_jax.cli import main
 

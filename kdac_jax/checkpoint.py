@@ -5,8 +5,11 @@ mid-save leaves nothing that `latest_step` would pick up; the previous checkpoin
 """
 
 import contextlib
+import logging
 import pathlib
 import re
+import shutil
+import sys
 import warnings
 
 import jax
@@ -40,6 +43,30 @@ def _quiet(level=absl_logging.ERROR):
             yield
     finally:
         absl_logging.set_verbosity(before)
+
+
+def _drop_closed_loop_reports() -> None:
+    """Once per process that saves: after a failed write (a full disk, a file-size limit) Orbax's
+    other write tasks report the same failure again, as tracebacks from threads and at garbage
+    collection, after the failure itself has been raised to the caller: asyncio's "Task exception
+    was never retrieved" for Orbax's serialisation tasks, and TensorStore's callbacks into the
+    closed event loop ("Event loop is closed", through sys.unraisablehook). Those two are dropped;
+    every other report is kept."""
+    hook = sys.unraisablehook
+    if getattr(hook, "drops_closed_loop_reports", False):
+        return
+
+    def unraisable(info):
+        if not (isinstance(info.exc_value, RuntimeError) and str(info.exc_value) == "Event loop is closed"):
+            hook(info)
+
+    def orbax_task(record) -> bool:  # asyncio's message names the task's coroutine and its file
+        message = record.getMessage()
+        return not (message.startswith("Task exception was never retrieved") and "orbax" in message)
+
+    unraisable.drops_closed_loop_reports = True
+    sys.unraisablehook = unraisable
+    logging.getLogger("asyncio").addFilter(orbax_task)
 
 
 def _manager(run_dir, keep: int | None = None, read_only: bool = True) -> ocp.CheckpointManager:
@@ -86,12 +113,13 @@ class Checkpointer:
 
     def __init__(self, run_dir, config):
         self.config = config
+        _drop_closed_loop_reports()
         self._manager = _manager(run_dir, keep=config.keep_checkpoints, read_only=False)
 
     def save(self, carry) -> int:
         step = int(np.max(carry.env_steps))  # the same for every seed
         tree = _saved_tree(carry, self.config.checkpoint_buffer)
-        with _quiet():
+        with _quiet(absl_logging.FATAL):  # a failed save raises; Orbax's own error lines would repeat it
             self._manager.save(step, args=ocp.args.Composite(
                 state=ocp.args.StandardSave(tree),
                 config=ocp.args.JsonSave(config_lib.to_dict(self.config))), force=True)
@@ -99,8 +127,16 @@ class Checkpointer:
         return step
 
     def close(self):
-        with _quiet():
+        with _quiet(absl_logging.FATAL):  # after a failed save, Orbax's error lines would repeat it
             self._manager.close()
+
+
+def remove_incomplete(run_dir) -> None:
+    """Removes the temporary folders of checkpoints whose save failed (Orbax names them
+    `<step>.orbax-checkpoint-tmp-*` and renames one only once it is complete), so a full disk
+    gets their space back; complete checkpoints are never touched."""
+    for tmp in checkpoint_dir(run_dir).glob("*.orbax-checkpoint-tmp*"):
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def latest_step(run_dir) -> int | None:
@@ -227,3 +263,4 @@ def _agent_index(config, seed_index: int, setting: str | None) -> int:
         raise CheckpointError(f"setting={setting!r} is invalid: the sweep's settings are "
                               f"{', '.join(labels)} (or load from its folder sweep/<setting>)")
     return labels.index(setting) * config.num_seeds + seed_index
+

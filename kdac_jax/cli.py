@@ -51,9 +51,11 @@ def build_parser(env: str | None = None) -> argparse.ArgumentParser:
     the preset's value (`default 64; point_mass preset: 8`)."""
     parser = argparse.ArgumentParser(
         prog="train.py", allow_abbrev=False,
-        description="Train KDAC on MJX environments. Each value comes from, last one winning: the "
-                    "paper's defaults (shown below), the env's preset (configs/<env>.yaml; "
-                    "each field shows the chosen --env's preset value), --config FILE, then these flags. Values use YAML syntax.")
+        description="Train KDAC or a baseline (--algorithm) on MJX, gymnasium or local environments. "
+                    "Each value comes from, last one winning: the paper's defaults (shown below), "
+                    "the env's preset (configs/<env>.yaml; each field shows the chosen --env's "
+                    "preset value), the algorithm's preset (configs/algorithms/<algorithm>.yaml), "
+                    "--config FILE, then these flags. Values use YAML syntax.")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="YAML file of config fields applied over the env preset")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
@@ -128,11 +130,8 @@ def main(argv=None) -> int:
     except (jax.errors.JaxRuntimeError, MemoryError) as err:
         if not is_out_of_memory(err):
             raise
-        agents = f"sweep agents={config.num_members}, " if config.is_sweep else ""
-        return _bad_start(f"error: out of memory for this run (num_envs={config.num_envs}, "
-                          f"num_seeds={config.num_seeds}, {agents}buffer_size={config.buffer_size:,}, "
-                          f"batch_size={config.batch_size}): {(str(err) or type(err).__name__).splitlines()[0]}",
-                          run_dir, args)
+        return _bad_start(f"error: out of memory for this run ({program_sizes(config)}): "
+                          f"{(str(err) or type(err).__name__).splitlines()[0]}", run_dir, args)
     except runner.NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_DIVERGED
@@ -142,6 +141,20 @@ def main(argv=None) -> int:
         return EXIT_INTERRUPTED
     print(runner.final_line(summary))
     return 0
+
+
+def program_sizes(config) -> str:
+    """The sizes that make a run's program large: envs, agents, replay, batch, networks and the
+    algorithm's own (`algorithms.Algorithm.size_fields`: KDAC's N and n, TQC's critics and atoms)."""
+    from kdac_jax import algorithms
+
+    sizes = {"num_envs": config.num_envs, "num_seeds": config.num_seeds}
+    if config.is_sweep:
+        sizes["sweep agents"] = config.num_members
+    sizes.update(buffer_size=f"{config.buffer_size:,}", batch_size=config.batch_size,
+                 actor_hidden=list(config.actor_hidden), critic_hidden=list(config.critic_hidden))
+    sizes.update({name: getattr(config, name) for name in algorithms.of(config).size_fields})
+    return ", ".join(f"{name}={value}" for name, value in sizes.items())
 
 
 def is_out_of_memory(err: BaseException) -> bool:
@@ -166,8 +179,4 @@ def _resume_config(args, overrides: dict):
         raise config_lib.ConfigError("--resume needs a run directory (got an empty one)")
     if args.config:
         raise config_lib.ConfigError("--config cannot be combined with --resume")
-    moved = [f"--{name}" for name in ("output_dir", "run_name") if name in overrides]
-    if moved:
-        raise config_lib.ConfigError(f"{' and '.join(moved)} cannot be combined with --resume: "
-                                     "a resumed run stays in its run directory")
     return api.resume_run(args.resume, overrides)

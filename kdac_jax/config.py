@@ -21,6 +21,7 @@ PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gy
 
 INT32_MAX = 2**31 - 1
 FLOAT32_MAX = 3.4028234663852886e38
+FLOAT32_TINY = 1.1754943508222875e-38  # the smallest normal float32
 HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
 ALGORITHMS = {"kdac": ("k_start", "k_end", "eta"), "ddpg": (), "td3": (), "sac": (), "tqc": ()}
@@ -60,7 +61,9 @@ def _yaml_load(text: str):
 
 
 def _state(default):
-    """A field that defines what a run's saved state means: a resume must not change it."""
+    """A field that defines what a run's saved state means, or that acted only at its start (the
+    warmup, the initial temperature): a resume must not change it, since the change could not take
+    effect and config.yaml would then record what did not run."""
     return dataclasses.field(default=default, metadata={"state": True})
 
 
@@ -130,7 +133,7 @@ class KDACConfig:
     """xi, Polyak rate of both target networks after every gradient step."""
     buffer_size: int = _state(1_000_000)
     """Replay capacity in transitions."""
-    warmup_steps: int = 10_000
+    warmup_steps: int = _state(10_000)
     """Transitions collected with uniform random actions before the first gradient step."""
     update_ratio: float = 1.0
     """Gradient steps per collected transition; update_ratio * num_envs must be a whole number
@@ -183,7 +186,7 @@ class KDACConfig:
     """TD3: the smoothing noise is clipped to [-noise_clip, noise_clip]."""
     policy_delay: int = 2
     """TD3: critic steps per actor and target-network step."""
-    init_alpha: float = 1.0
+    init_alpha: float = _state(1.0)
     """SAC, TQC: initial entropy temperature alpha, then learned towards the entropy -|A|."""
     alpha_lr: float = 3e-4
     """SAC, TQC: Adam learning rate of log alpha."""
@@ -353,6 +356,10 @@ class KDACConfig:
             need(not isinstance(value, float) or math.isfinite(value), field, "must be finite")
             need(not isinstance(value, float) or abs(value) <= FLOAT32_MAX, field,
                  "must be finite in float32 (|value| <= 3.4e38), the dtype it is computed in")
+            # 1e-50 is 0 in float32: a "> 0" check made in float64 would pass it, then it is 0
+            need(not isinstance(value, float) or value == 0 or abs(value) >= FLOAT32_TINY, field,
+                 "must be 0 or at least 1.2e-38 in magnitude (smaller is 0 or subnormal in "
+                 "float32, the dtype it is computed in)")
         for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
                       "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes",
                       "checkpoint_every", "keep_checkpoints", "num_seeds"):
@@ -366,6 +373,10 @@ class KDACConfig:
              f"must be <= {INT32_MAX - self.num_envs:,} (int32 buffer indices)")
         need(-INT32_MAX <= self.seed <= INT32_MAX - self.num_seeds, "seed",
              f"must be in [{-INT32_MAX:,}, {INT32_MAX - self.num_seeds:,}] (seed + num_seeds is an int32)")
+        for field in (f.name for f in dataclasses.fields(self)):  # e.g. policy_delay, episode_length
+            value = getattr(self, field)
+            need(not isinstance(value, int) or isinstance(value, bool) or abs(value) <= INT32_MAX,
+                 field, f"must be <= {INT32_MAX:,} in magnitude (it reaches the device as an int32)")
         need(self.num_devices >= 0, "num_devices", "must be >= 0 (0 means all local devices)")
         need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",
              "must be a non-empty list of positive widths")

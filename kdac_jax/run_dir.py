@@ -133,6 +133,7 @@ def new_run_dir(config) -> pathlib.Path:
     # resolved once ('..', symlinks) before any check: 'd/missing/../X' is d/X, the folder it names
     run_dir = pathlib.Path(os.path.realpath(pathlib.Path(config.output_dir) / name))
     cannot = lambda err: RunDirError(f"cannot write run directory {str(run_dir)!r}: {err.strerror}")
+    _check_path_length(run_dir, config)
     try:
         entries = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else []
         holds_run = bool(entries) and not never_ran(run_dir)
@@ -176,6 +177,28 @@ def new_run_dir(config) -> pathlib.Path:
     return run_dir
 
 
+DEEPEST_FILE = 160
+"""Bytes below a run dir that its deepest file takes, with room: Orbax's temporary checkpoint
+folders (`checkpoints/<step>.orbax-checkpoint-tmp-<time>/state/ocdbt.process_0/d/<32 hex>`)."""
+
+
+def _check_path_length(run_dir: pathlib.Path, config) -> None:
+    """Refuses, before anything is made, a run dir whose deepest files would pass the file
+    system's path limit: the run would train, then fail at its first checkpoint."""
+    existing = next(p for p in (run_dir, *run_dir.parents) if os.path.exists(p))  # no raise if too long
+    try:
+        limit = os.pathconf(existing, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        limit = 4096
+    settings = [len(f"sweep/{config_lib.setting_label(s)}/") for s in config.sweep_settings()] if config.is_sweep else [0]
+    need = len(os.fsencode(str(run_dir))) + 1 + max(DEEPEST_FILE, max(settings) + 64)
+    if need > limit:
+        raise RunDirError(f"output directory {str(run_dir)[:80]!r}... is {len(os.fsencode(str(run_dir))):,} "
+                          f"bytes long, and the run's deepest files need about {need - len(os.fsencode(str(run_dir))):,} "
+                          f"more, past this file system's path limit of {limit:,} bytes; nothing was "
+                          "written: pick a shorter --output_dir / --run_name")
+
+
 def _drop_stale_settings(run_dir: pathlib.Path, config) -> None:
     """A run dir started again in place (nothing trained in it) may hold the setting folders of the
     sweep its stopped attempt had; those not among this config's settings are removed, so evaluate
@@ -198,12 +221,20 @@ def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
     part_of_sweep(run_dir)
     if not (run_dir / "config.yaml").is_file():
         raise RunDirError(f"--resume {str(run_dir)!r}: no run there (config.yaml missing)")
-    for name, want_dir in (("metrics.jsonl", False), ("tb", True), ("summary.json", False)):
-        path = run_dir / name
-        if path.exists() and path.is_dir() != want_dir:
-            raise RunDirError(f"--resume {str(run_dir)!r}: {name} is a {'file' if want_dir else 'folder'}"
-                              f", where the run keeps its {'TensorBoard events folder' if want_dir else 'file'};"
-                              " nothing was changed: move it away (the run writes it again), then resume")
+    moved = [f"--{name}" for name in ("output_dir", "run_name") if name in overrides]
+    if moved:  # the CLI's flags and the API's fields alike
+        raise config_lib.ConfigError(f"{' and '.join(moved)} cannot be combined with --resume: "
+                                     "a resumed run stays in its run directory")
+    # the run's own files and each sweep setting's: a file where a folder belongs, or the reverse
+    settings = [p for p in (run_dir / "sweep").glob("*") if (p / SETTING_FILE).is_file()]
+    for folder in (run_dir, *sorted(settings)):
+        for name, want_dir in (("metrics.jsonl", False), ("tb", True), ("summary.json", False)):
+            path = folder / name
+            if path.exists() and path.is_dir() != want_dir:
+                shown = str(path.relative_to(run_dir))
+                raise RunDirError(f"--resume {str(run_dir)!r}: {shown} is a {'file' if want_dir else 'folder'}"
+                                  f", where the run keeps its {'TensorBoard events folder' if want_dir else 'file'};"
+                                  " nothing was changed: move it away (the run writes it again), then resume")
     if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
         _refuse_logs_without_checkpoint(run_dir)
         saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))

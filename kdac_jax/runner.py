@@ -328,16 +328,19 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
                 stop.saved = True
         if saved_at != env_steps:  # stopped early (a signal, max_chunks): keep where it got to
             saved_at = checkpointer.save(carry)
-    except OSError as err:  # the disk filled up, the folder went away: what is on disk stays valid
-        _try_summary(sinks, records, env_steps, f"cannot write: {err.strerror or err}")
-        raise RunDirError(f"cannot write to run directory {str(run_dir)!r}: {err.strerror or err}; "
-                          f"{_kept(saved_at)}") from err
     except NonFiniteError as err:
         _try_summary(sinks, records, env_steps, f"diverged: {err}")
         raise
-    except Exception as err:  # e.g. the caller's on_record raised: the run dir still says what ran
-        _try_summary(sinks, records, env_steps, f"failed: {type(err).__name__}: {err}")
-        raise
+    except Exception as err:
+        reason = write_failure(err)
+        if reason is None:  # e.g. the caller's on_record raised: the run dir still says what ran
+            _try_summary(sinks, records, env_steps, f"failed: {type(err).__name__}: {err}")
+            raise
+        # the disk filled up, a file-size limit, the folder went away: what is on disk stays valid
+        checkpoint.remove_incomplete(run_dir)  # the half-written one: its space lets the summary in
+        _try_summary(sinks, records, env_steps, f"cannot write: {reason}")
+        raise RunDirError(f"cannot write to run directory {str(run_dir)!r}: {reason}; "
+                          f"{_kept(saved_at)}") from None
     finally:
         sinks.close()
         checkpointer.close()
@@ -346,6 +349,23 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
         _say(f"interrupted: saved checkpoint at env step {saved_at} in {run_dir}")
         raise Stopped(stop.signum)
     return sinks.summary(records, env_steps, "finished")
+
+
+def write_failure(err: BaseException) -> str | None:
+    """Why writing failed, in a few words, if `err` is a failed write (None otherwise): an OSError,
+    or what Orbax and TensorStore raise for one (a ValueError or RuntimeError whose text carries
+    RESOURCE_EXHAUSTED for a full disk or OUT_OF_RANGE for a file-size limit)."""
+    if isinstance(err, OSError):
+        return err.strerror or str(err)
+    text = str(err)
+    for marker, reason in (("RESOURCE_EXHAUSTED", "no space left on the device"),
+                           ("No space left", "no space left on the device"),
+                           ("OUT_OF_RANGE", "a file grew past the file-size limit"),
+                           ("File too large", "a file grew past the file-size limit"),
+                           ("Disk quota exceeded", "the disk quota is exceeded")):
+        if marker in text:
+            return reason
+    return None
 
 
 def _try_summary(sinks, records, env_steps, ended: str) -> None:

@@ -138,3 +138,15 @@ def test_a_progress_fn_that_raises_stops_the_run_and_its_summary_says_why(tmp_pa
         kdac_jax.train(SMALL, run_dir=tmp_path / "run", progress=False, progress_fn=broken)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["ended"] == "failed: RuntimeError: my callback broke" and not summary["finished"]
+
+
+def test_an_api_resume_cannot_move_the_run(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text("env: point_mass\n")
+    before = (run_dir / "config.yaml").read_bytes()
+    for field in ("output_dir", "run_name"):
+        with pytest.raises(ConfigError, match=f"--{field} cannot be combined with --resume: a resumed "
+                                              "run stays in its run directory"):
+            kdac_jax.train({field: str(tmp_path / "elsewhere")}, run_dir=run_dir, resume=True)
+    assert (run_dir / "config.yaml").read_bytes() == before and not (tmp_path / "elsewhere").exists()

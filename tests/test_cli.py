@@ -30,6 +30,9 @@ def test_help_documents_every_flag():
         assert f"--{name}" in proc.stdout
     assert "--resume" in proc.stdout and "--seed" in proc.stdout
     assert "Boltzmann softmax temperature" in proc.stdout  # field docstrings are the help text
+    text = " ".join(proc.stdout.split())
+    assert "Train KDAC or a baseline (--algorithm)" in text  # every layer of the precedence:
+    assert "the env's preset (configs/<env>.yaml" in text and "the algorithm's preset (configs/algorithms/" in text
     titles = [title for title, _ in cli.HELP_GROUPS]
     positions = [proc.stdout.index(f"\n{title}:\n") for title in titles]
     assert positions == sorted(positions)  # every group, in order

@@ -30,7 +30,12 @@ def execute(path, run_dir, out_dir, monkeypatch) -> str:
     notebook = nbformat.read(path, as_version=4)
     NotebookClient(notebook, timeout=600, kernel_name="python3",
                    resources={"metadata": {"path": str(path.parent)}}).execute()
-    return "\n".join(o.get("text", "") for c in notebook.cells for o in c.get("outputs", []))
+    outputs = [o for c in notebook.cells for o in c.get("outputs", [])]
+    # no third-party chatter in red: absl's Orbax lines, Orbax's or Brax's UserWarnings
+    noise = [line for o in outputs if o.get("name") == "stderr" for line in o.get("text", "").splitlines()
+             if "WARNING" in line or "Warning:" in line or "warnings.warn" in line]
+    assert not noise, noise
+    return "\n".join(o.get("text", "") for o in outputs)
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])

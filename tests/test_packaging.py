@@ -43,8 +43,9 @@ def test_extras_name_what_the_readme_tells_users_to_install():
 
     root = pathlib.Path(__file__).resolve().parent.parent
     extras = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
-    readme = (root / "README.md").read_text()
+    manual = (root / "docs" / "USAGE.md").read_text()  # the README links to it for the extras
+    assert "docs/USAGE.md" in (root / "README.md").read_text()
     assert any(dep.startswith("tensorboard>=") for dep in extras["viz"])  # the viewer, not only tensorboardX
     assert any(dep.startswith("wandb>=") for dep in extras["wandb"])
-    for extra in ("viz", "gym", "wandb"):
-        assert f'".[{extra}]"' in readme
+    for extra in ("viz", "gym", "wandb", "notebooks", "cuda"):
+        assert extra in extras and f'".[{extra}' in manual, extra

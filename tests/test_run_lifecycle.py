@@ -20,7 +20,7 @@ from kdac_jax import checkpoint, cli, runner
 from kdac_jax import run_dir as run_dir_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
 
-from conftest import cli_flags, tiny_config
+from conftest import cli_flags, small_filesystem, tiny_config
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SMALL = dict(episode_length=20, actor_hidden=(16,), critic_hidden=(16,), num_quantiles=4,
@@ -156,15 +156,17 @@ def test_second_signal_stops_at_once_and_leaves_a_resumable_run(tmp_path):
     assert steps == sorted(set(steps)) and steps[-1] == step + 400
 
 
-@pytest.mark.parametrize("after_s", [0.3, 1.5])
-def test_signal_while_starting_up_exits_cleanly(tmp_path, after_s):
+@pytest.mark.parametrize("signum, after_s", [(signal.SIGINT, 0.3), (signal.SIGINT, 1.5),
+                                             (signal.SIGHUP, 0.3)])
+def test_signal_while_starting_up_exits_cleanly(tmp_path, signum, after_s):
     """Imports (jaxlib, numpy, mujoco) and config: a KeyboardInterrupt raised inside a C
-    extension's import would turn into an ImportError or an abort; train.py stops at once instead."""
+    extension's import would turn into an ImportError or an abort; train.py stops at once instead,
+    and says so for a closed terminal (SIGHUP) as for Ctrl-C."""
     proc = start(*FLAGS, "--output_dir", str(tmp_path), "--run_name", "u")
     time.sleep(after_s)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == cli.EXIT_INTERRUPTED, err
+    assert proc.returncode == 128 + signum, err
     assert "interrupted" in err and "Traceback" not in err
 
 
@@ -218,6 +220,9 @@ def test_resume_falls_back_to_the_newest_checkpoint_that_restores(finished, tmp_
                 if line.startswith("warning:") and "checkpoint" in line]
     assert len(warnings) == 1 and "checkpoint 1132 in" in warnings[0]
     assert "resuming from checkpoint 800" in warnings[0] and "ERROR:absl" not in proc.stderr
+    # one line naming the step and the reason, not TensorStore's spec dump
+    assert len(warnings[0]) < 700 and "tensorstore_spec" not in proc.stderr, warnings[0]
+    assert "\n" not in warnings[0] and "resuming from the checkpoint at env step 800" in proc.stderr
     moved = run_dir / "unrestorable_checkpoints" / "1132"
     assert hashes(moved) == corrupt  # kept as it was, out of the way
     assert [r["env_steps"] for r in read_metrics(run_dir)] == [400, 600, 800, 1000, 1200, 1400, 1500]
@@ -243,6 +248,32 @@ def test_full_disk_stops_with_a_message_and_keeps_the_last_checkpoint(tmp_path, 
     assert int(checkpoint.restore(tmp_path / "d", template, config).env_steps) == 800
 
 
+@pytest.mark.parametrize("limit", ["full_disk", "file_size"])
+def test_a_real_full_disk_or_file_size_limit_is_one_line_and_a_truthful_run_dir(tmp_path, limit):
+    """A 1 MB tmpfs that the checkpoints fill, or `ulimit -f` that a checkpoint file outgrows:
+    exit 2, one error line naming the last good checkpoint, no traceback, and a summary.json
+    saying why the run ended (the half-written checkpoint's space is given back first)."""
+    flags = [*cli_flags(**{**SMALL, "buffer_size": 4000}, total_steps=4000, checkpoint_every=200,
+                        keep_checkpoints=50), "--run_name", "d"]
+    with small_filesystem(tmp_path / "disk", size="1m" if limit == "full_disk" else "64m") as disk:
+        command = [sys.executable, str(ROOT / "train.py"), *flags, "--output_dir", str(disk)]
+        if limit == "file_size":  # KiB: config, log and events fit; a checkpoint's buffer does not
+            command = ["bash", "-c", 'ulimit -f 40 && exec "$@"', "bash", *command]
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2, proc.stderr[-3000:]
+        assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+        errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+        assert len(errors) == 1 and "error: cannot write to run directory" in errors[0], proc.stderr[-3000:]
+        run_dir = disk / "d"
+        saved = checkpoint.latest_step(run_dir)
+        kept = f"last good checkpoint: env step {saved}" if saved else "no checkpoint had been saved yet"
+        assert kept in errors[0], errors[0]
+        if saved or read_metrics(run_dir):  # a run that logged says how it ended
+            summary = json.loads((run_dir / "summary.json").read_text())
+            assert summary["ended"].startswith("cannot write: ") and not summary["finished"]
+        assert not list(checkpoint.checkpoint_dir(run_dir).glob("*tmp*"))
+
+
 def test_out_of_device_memory_names_the_sizes_and_leaves_no_run_dir(tmp_path, monkeypatch, capsys):
     def make_train(config):
         raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 1.00TiB")
@@ -251,7 +282,12 @@ def test_out_of_device_memory_names_the_sizes_and_leaves_no_run_dir(tmp_path, mo
     assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "m"]) == cli.EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert "error: out of memory for this run (num_envs=4, num_seeds=1, buffer_size=2,000" in err
+    assert "critic_hidden=[16], num_quantiles=4, mc_samples=2)" in err  # KDAC's own sizes too
     assert not (tmp_path / "m").exists()
+    # TQC's critics are named where they make the program large (2,000 critics: 737 GB)
+    assert cli.main([*FLAGS, "--algorithm", "tqc", "--num_critics", "2000", "--output_dir",
+                     str(tmp_path), "--run_name", "t"]) == cli.EXIT_BAD_INPUT
+    assert "num_critics=2000, num_quantiles=4)" in capsys.readouterr().err
 
 
 def test_a_stop_in_the_last_chunk_leaves_a_summary_and_the_resume_has_nothing_to_do(tmp_path):
@@ -299,14 +335,15 @@ def test_sighup_saves_like_sigterm_and_the_summary_says_so(tmp_path):
 
 
 def test_a_failed_start_never_removes_a_folder_it_did_not_make(tmp_path, monkeypatch, capsys):
-    """A run dir left by an attempt stopped while compiling (config.yaml only) is started again in
-    place; when that start fails, the folder stays: this process did not make it."""
+    """A run dir left by an attempt stopped while compiling (config.yaml and its lock file) is
+    started again in place; when that start fails, the folder stays: this process did not make it."""
     def make_train(config):
         raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 1.00TiB")
 
     earlier = tmp_path / "m"
     earlier.mkdir()
     (earlier / "config.yaml").write_text("env: point_mass\n")
+    (earlier / run_dir_lib.LOCK_FILE).write_text("")
     monkeypatch.setattr(runner, "make_train", make_train)
     assert cli.main([*FLAGS, "--output_dir", str(tmp_path), "--run_name", "m"]) == cli.EXIT_BAD_INPUT
     assert "error: out of memory" in capsys.readouterr().err

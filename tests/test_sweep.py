@@ -125,6 +125,18 @@ def test_a_sweep_logs_each_setting_as_a_multi_seed_run_and_loads_its_agents(tmp_
     with pytest.raises(ConfigError, match="--k_start cannot be given with --resume here: the run "
                                           "sweeps k_start"):
         runner.resume_config(run_dir, {"k_start": 0.5, "total_steps": 2000})
+    # a setting folder's own files are checked before any compile, as the run dir's are
+    setting = run_dir / "sweep" / labels[1]
+    shutil.rmtree(setting / "tb")
+    (setting / "tb").write_text("")
+    with pytest.raises(RunDirError, match=f"sweep/{labels[1]}/tb is a file, where the run keeps its "
+                                          "TensorBoard events folder; nothing was changed"):
+        runner.resume_config(run_dir, {"total_steps": 2000})
+    (setting / "tb").unlink()
+    (setting / "metrics.jsonl").unlink()
+    (setting / "metrics.jsonl").mkdir()
+    with pytest.raises(RunDirError, match=f"sweep/{labels[1]}/metrics.jsonl is a folder"):
+        runner.resume_config(run_dir, {"total_steps": 2000})
 
 
 def test_an_interrupted_sweep_resumes_to_the_same_logs(tmp_path):
