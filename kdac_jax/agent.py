@@ -27,18 +27,29 @@ class TrainingCarry:
     env_state: EnvState
     key: jax.Array
     env_steps: jax.Array
+    hparams: dict = None
+    """The agent's traced hyperparameters (`member_hyperparams`): arguments of every compiled
+    program, not constants in it, so runs that differ only in them share their programs. Not
+    checkpointed: a restored carry takes them from the run's config."""
 
 
 def member_hyperparams(config) -> dict:
     """Each agent's values of the learner's traced fields (`config.sweepable`; agent m of
-    `config.member_configs()`), float32 on the host: the settings the agents of one program may
-    differ in (`KDACConfig.sweep`). As constants of the compiled program they cost nothing per
-    step, and the single run and a sweep's agent compute from the same float32 values. Scalars for
-    one agent, [M] arrays along the agent axis for M agents."""
+    `config.member_configs()`), the settings the agents of one program may differ in
+    (`KDACConfig.sweep`), and the run's `total_steps` (eq. 23's T), float32 on the host: the single
+    run and a sweep's agent compute from the same float32 values. They travel in the carry
+    (`TrainingCarry.hparams`), so a program does not depend on them. Scalars for one agent, [M]
+    arrays along the agent axis for M agents."""
     members = config.member_configs()
     values = {name: np.array([getattr(m, name) for m in members], np.float32)
-              for name in config.sweepable}
+              for name in (*config.sweepable, "total_steps")}
     return {k: v if len(members) > 1 else v[0] for k, v in values.items()}
+
+
+def with_hyperparams(carry: TrainingCarry, config, placement=None) -> TrainingCarry:
+    """`carry` holding the run's `member_hyperparams` (on `placement`, a sharding, where given)."""
+    values = member_hyperparams(config)
+    return carry.replace(hparams={k: jax.device_put(v, placement) for k, v in values.items()})
 
 
 def ignore_trace(name: str) -> None:
@@ -72,10 +83,10 @@ class Agent:
     (both return the carry's next key rather than the carry: on the host path a jitted function
     that returned the undonated carry would copy the whole replay buffer every env step);
     - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
-    - `learn(carry, update_key, hparams) -> (carry, metrics)`: `updates_per_env_step` gradient
-      steps on batches from the buffer, at the carry's step count;
-    - `value(carry, obs, action, hparams) -> [B]`: the learner's Q estimate at the carry's step count.
-    `hparams` is one agent's traced hyperparameters (`member_hyperparams`, scalars).
+    - `learn(carry, update_key) -> (carry, metrics)`: `updates_per_env_step` gradient
+      steps on batches from the buffer, at the carry's step count and hyperparameters;
+    - `value(carry, obs, action) -> [B]`: the learner's Q estimate at the carry's step count.
+    The carry's `hparams` are one agent's traced hyperparameters (`member_hyperparams`, scalars).
     """
 
     init: Callable
@@ -115,7 +126,7 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
             batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
         return learner.update(train_state, batch, key, env_steps, hparams)
 
-    def learn(carry: TrainingCarry, update_key, hparams: dict):
+    def learn(carry: TrainingCarry, update_key):
         sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(
             jax.random.split(update_key, config.updates_per_env_step)), 1, 0)
         # All of this env step's batches are drawn up front (the buffer does not change between
@@ -124,15 +135,15 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
             batches = jax.vmap(lambda k: replay_buffer.sample(carry.buffer, k, config.batch_size))(
                 sample_keys)
         train_state, metrics = jax.lax.scan(
-            lambda ts, xs: sgd_step(ts, *xs, carry.env_steps, hparams), carry.train_state,
+            lambda ts, xs: sgd_step(ts, *xs, carry.env_steps, carry.hparams), carry.train_state,
             (batches, update_keys))
         # a step's metric: the mean over its gradient steps, or the last of the learner's last_metrics
         return carry.replace(train_state=train_state), {
             name: value[-1] if name in learner.last_metrics else jnp.mean(value)
             for name, value in metrics.items()}
 
-    def value(carry: TrainingCarry, obs, action, hparams: dict):
-        return learner.value(carry.train_state, obs, action, carry.env_steps, hparams)
+    def value(carry: TrainingCarry, obs, action):
+        return learner.value(carry.train_state, obs, action, carry.env_steps, carry.hparams)
 
     return Agent(init=init, random_action=random_action, act=act, store=store,
                  learn=learn, value=value)

@@ -96,9 +96,10 @@ def _reason(err: BaseException) -> str:
 
 
 def _saved_tree(carry, with_buffer: bool):
-    """What goes on disk: the carry, without the buffer if asked, and with zero-size arrays (MJX
-    keeps some, which Orbax cannot write) left out as empty nodes."""
-    tree = carry if with_buffer else carry.replace(buffer=None)
+    """What goes on disk: the carry, without the buffer if asked and without its hyperparameters
+    (the run's config gives them), and with zero-size arrays (MJX keeps some, which Orbax cannot
+    write) left out as empty nodes."""
+    tree = (carry if with_buffer else carry.replace(buffer=None)).replace(hparams=None)
     return jax.tree.map(lambda x: None if x.size == 0 else x, tree)
 
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace,
-                            make_agent, member_hyperparams)
+                            make_agent, with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.evaluation import episode_metrics
 from kdac_jax.host_envs import HostVectorEnv
@@ -28,7 +28,6 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
                               config.seed + EVAL_SEED_OFFSET)
     learner = make_learner(config, venv.obs_size, venv.action_size)
     agent = make_agent(config, learner)
-    hparams = member_hyperparams(config)  # one agent: a gym: env takes no sweep
 
     def counted(name, fn):
         def traced(*args):
@@ -39,11 +38,11 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     random_action = jax.jit(agent.random_action)
     store = jax.jit(agent.store, donate_argnums=0)
     act = jax.jit(counted("act", agent.act))
-    learn = jax.jit(counted("train_chunk", lambda carry, key: agent.learn(carry, key, hparams)),
+    learn = jax.jit(counted("train_chunk", agent.learn),
                     donate_argnums=0)
     summarize = jax.jit(lambda carry, per_step: chunk_metrics(learner, carry, per_step))
 
-    def act_and_score(train_state, env_steps, obs):
+    def act_and_score(train_state, env_steps, hparams, obs):
         action = learner.policy(train_state.actor_params, obs)
         return action, learner.value(train_state, obs, action, env_steps, hparams)
 
@@ -52,7 +51,7 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     def init(key) -> TrainingCarry:
         key, learner_key, _ = jax.random.split(key, 3)
         venv.reset(config.seed)
-        return jax.jit(agent.init)(key, learner_key, None)
+        return with_hyperparams(jax.jit(agent.init)(key, learner_key, None), config)  # one agent
 
     def warmup(carry: TrainingCarry) -> TrainingCarry:
         on_trace("warmup")
@@ -100,7 +99,8 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
         alive = np.ones(config.eval_episodes)
         terminated = np.zeros(config.eval_episodes)
         for t in range(config.episode_length):
-            action, q_t = jax.device_get(act_and_score(carry.train_state, carry.env_steps, obs))
+            action, q_t = jax.device_get(act_and_score(carry.train_state, carry.env_steps,
+                                                       carry.hparams, obs))
             transition, done, term, _ = eval_venv.step(action)
             rewards[t], alive_steps[t], q[t] = transition.reward, alive, q_t
             terminated = np.where(alive > 0, term.astype(float), terminated)

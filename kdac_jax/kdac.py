@@ -41,8 +41,8 @@ class KDAC:
 
 
 def clipped_at(config, env_steps, hparams):
-    """K of eq. 23 at `env_steps` for one agent's k_start and k_end (`hparams`)."""
-    return losses.num_clipped_quantiles(env_steps, config.total_steps, config.num_quantiles,
+    """K of eq. 23 at `env_steps` for one agent's k_start, k_end and T (`hparams`, traced)."""
+    return losses.num_clipped_quantiles(env_steps, hparams["total_steps"], config.num_quantiles,
                                         hparams["k_start"], hparams["k_end"], config.k_decay)
 
 

@@ -9,7 +9,7 @@ import dataclasses
 import jax
 
 from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace, initial_key,
-                            make_agent, member_hyperparams)
+                            make_agent, with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_evaluator
@@ -36,8 +36,8 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     With M = `config.num_members` > 1 agents (seeds, and the settings of `config.sweep`) each
     function maps over a leading agent axis of the carry, the keys (`initial_key`) and the
     metrics; agent m trains with its own traced hyperparameters (`member_hyperparams`; KDAC:
-    k_start, k_end, eta), baked into the program as constants along that axis. With several devices the carry is sharded across them
-    (`kdac_jax.sharding`); the functions are the same.
+    k_start, k_end, eta, and eq. 23's T), which the carry holds along that axis. With several
+    devices the carry is sharded across them (`kdac_jax.sharding`); the functions are the same.
     """
     num_devices = resolve_num_devices(config)
     mesh = make_mesh(num_devices) if num_devices > 1 else None
@@ -46,7 +46,6 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     learner = make_learner(config, venv.obs_size, venv.action_size)
     evaluate_policy = make_evaluator(eval_venv, learner.policy, config.discount)
     agent = make_agent(config, learner, mesh)
-    hparams = member_hyperparams(config)
     many = config.num_members > 1
 
     def init(key) -> TrainingCarry:
@@ -69,47 +68,52 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
         return carry
 
-    def env_step(carry: TrainingCarry, hp):
+    def env_step(carry: TrainingCarry, _):
         key, action, update_key = agent.act(carry, carry.env_state.brax_state.obs)
         carry, transition, stats = collect(carry.replace(key=key), action)
-        carry, metrics = agent.learn(agent.store(carry, transition), update_key, hp)
+        carry, metrics = agent.learn(agent.store(carry, transition), update_key)
         metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
         return carry, metrics
 
     def chunk_of(length: int):
-        def agent_chunk(carry: TrainingCarry, hp):
-            carry, per_step = jax.lax.scan(lambda c, _: env_step(c, hp), carry, None, length=length)
+        def agent_chunk(carry: TrainingCarry):
+            carry, per_step = jax.lax.scan(env_step, carry, None, length=length)
             return carry, chunk_metrics(learner, carry, per_step)
 
         def train_chunk(carry: TrainingCarry):
             on_trace("train_chunk")
-            return (jax.vmap(agent_chunk) if many else agent_chunk)(carry, hparams)
+            return (jax.vmap(agent_chunk) if many else agent_chunk)(carry)
 
         return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
 
-    def agent_evaluate(carry: TrainingCarry, key, hp):
+    def agent_evaluate(carry: TrainingCarry, key):
         return evaluate_policy(carry.train_state.actor_params,
-                               lambda obs, action: agent.value(carry, obs, action, hp), key)
+                               lambda obs, action: agent.value(carry, obs, action), key)
 
     def evaluate(carry: TrainingCarry, key):
         on_trace("evaluate")
-        return (jax.vmap(agent_evaluate) if many else agent_evaluate)(carry, key, hparams)
+        return (jax.vmap(agent_evaluate) if many else agent_evaluate)(carry, key)
 
     if many:  # independent agents side by side in one program: a leading agent axis
         init, warmup = jax.vmap(init), jax.vmap(warmup)
-    carry_layout, chunk_layout = {}, {}
+    carry_layout, chunk_layout, placement = {}, {}, None
     if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
-        shardings = carry_shardings(jax.eval_shape(init, initial_key(config)), mesh)
-        carry_layout = {"out_shardings": shardings}
+        placement = replicated(mesh)
+        shardings = carry_shardings(with_hyperparams(jax.eval_shape(init, initial_key(config)), config), mesh)
+        carry_layout = {"out_shardings": shardings.replace(hparams=None)}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
     train_chunk = chunk_of(config.chunk_env_steps)
+    init_without_hparams = jax.jit(init, **carry_layout)
+
+    def init_carry(key) -> TrainingCarry:  # the hparams join outside the program: it does not hold them
+        return with_hyperparams(init_without_hparams(key), config, placement)
 
     def compile_chunk(carry, num_env_steps: int = config.chunk_env_steps):
         chunk = train_chunk if num_env_steps == config.chunk_env_steps else chunk_of(num_env_steps)
         return chunk.lower(carry).compile()
 
     evaluate = jax.jit(evaluate)
-    return Trainer(init=jax.jit(init, **carry_layout),
+    return Trainer(init=init_carry,
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
                    train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate,
