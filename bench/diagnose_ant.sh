@@ -35,7 +35,7 @@ for variant in "$@"; do
     actor_lr1e4) flags=(--actor_lr 1e-4) ;;
     monotone) flags=(--quantile_head monotone) ;;                  # no sorts (speed option)
     bf16) flags=(--matmul_dtype bfloat16) ;;                       # bf16 products (speed option)
-    ddpg|td3|sac|tqc) flags=(--algorithm "$variant") ;;             # the baselines, same trainer
+    ddpg|td3|sac|tqc|sdpg) flags=(--algorithm "$variant") ;;        # the baselines, same trainer
     brax_sac)
       python bench/brax_sac_run.py --env "$env" --seeds "$(seq -s, 0 $((seeds - 1)))" \
         --total_steps "$steps" --num_envs 16 --updates_per_env_step 4 --num_evals $((steps / 20000 + 1)) \
@@ -44,5 +44,5 @@ for variant in "$@"; do
     *) echo "unknown variant $variant" >&2; exit 2 ;;
   esac
   python train.py "${reduced[@]}" "${flags[@]}" ${EXTRA:-} --output_dir "$out" --run_name "$variant" \
-    --no_progress 2>&1 | grep -v -i -e warning -e 'warn(' -e 'import warp'
+    --no_progress 2>&1 | grep --line-buffered -v -i -e warning -e 'warn(' -e 'import warp'
 done

@@ -25,7 +25,7 @@ fi
 copier=$!
 start=$(date +%s)
 timeout -s TERM -k 60 "$limit" python train.py "${args[@]}" --no_progress \
-  --compilation_cache_dir /tmp/kdac_cache 2>&1 | grep -v -i -e warn -e 'import warp' -e mujoco_warp
+  --compilation_cache_dir /tmp/kdac_cache 2>&1 | grep --line-buffered -v -i -e warn -e 'import warp' -e mujoco_warp
 kill "$copier" 2>/dev/null
 copy
 echo "$name: piece of $(( $(date +%s) - start )) s; last record at env step" \

@@ -15,12 +15,12 @@ cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 run() { local name=$1 limit; limit=$(budget "$2"); shift 2
   [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
-  echo "== $name (limit ${limit} s)"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
+  echo "== $name (limit ${limit} s)"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
 # a timed run of the real trainer (train.py); its log and summary are copied to $out/<name>.*
 train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
   [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
   echo "== $name (limit ${limit} s)"; local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
-  (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
+  (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
   cp "$dir/metrics.jsonl" "$out/$name.metrics.jsonl" 2>/dev/null; cp "$dir/summary.json" "$out/$name.summary.json" 2>/dev/null; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
 # lease: the default chunk, Brax SAC beside it, each speed option, then the update-only variants
@@ -43,7 +43,7 @@ for s in $sections; do
     cuda_sort_64) run cuda_sort_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set sort_kernel=cuda ;;
     bf16_64) run bf16_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set matmul_dtype=bfloat16 ;;  # every product in bf16
     monotone_64) run monotone_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set quantile_head=monotone ;;  # no sorts
-    algos_64) run algos_64 560 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 8 --algos kdac,ddpg,td3,sac,tqc,brax_sac --sac_epoch_vec_steps 50 ;;  # the paper's Fig. 6, same trainer
+    algos_64) run algos_64 560 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 8 --algos kdac,ddpg,td3,sac,tqc,sdpg,brax_sac --sac_epoch_vec_steps 50 ;;  # the paper's Fig. 6, same trainer
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;
     sac_64) run sac_64 280 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --sac_epoch_vec_steps 50 --algos brax_sac ;;
     env_walker) run env_walker 100 env_throughput.py --envs walker2d --num_envs 64,1024,4096 --steps 200 ;;

@@ -2,7 +2,7 @@
 num_envs / batch / update ratio.
 
   python bench/train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --out FILE
-  python bench/train_throughput.py --algos kdac,ddpg,td3,sac,tqc,brax_sac --out FILE   # the paper's Fig. 6
+  python bench/train_throughput.py --algos kdac,ddpg,td3,sac,tqc,sdpg,brax_sac --out FILE   # the paper's Fig. 6
 Reports env steps/s and gradient updates/s in steady state (compile excluded, timed separately),
 the time per 1e6 env steps, each one's time as a ratio to KDAC's (where KDAC is among them) and
 peak GPU memory. Brax SAC numbers are its own `training/sps` of an epoch after the compiling one.

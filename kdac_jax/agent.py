@@ -46,10 +46,9 @@ def member_hyperparams(config) -> dict:
     return {k: v if len(members) > 1 else v[0] for k, v in values.items()}
 
 
-def with_hyperparams(carry: TrainingCarry, config, placement=None) -> TrainingCarry:
-    """`carry` holding the run's `member_hyperparams` (on `placement`, a sharding, where given)."""
-    values = member_hyperparams(config)
-    return carry.replace(hparams={k: jax.device_put(v, placement) for k, v in values.items()})
+def with_hyperparams(carry: TrainingCarry, config) -> TrainingCarry:
+    """`carry` holding the run's `member_hyperparams`, as arrays."""
+    return carry.replace(hparams={k: jnp.asarray(v) for k, v in member_hyperparams(config).items()})
 
 
 def ignore_trace(name: str) -> None:

@@ -4,7 +4,7 @@ checkpoints and start checks pick a learner, and ask what is particular to it.""
 import dataclasses
 from typing import Callable
 
-from kdac_jax import kdac, sac, td3, tqc
+from kdac_jax import kdac, sac, sdpg, td3, tqc
 
 
 def _none(config) -> list:
@@ -44,6 +44,8 @@ ALGORITHMS = {
     "sac": Algorithm(sac.make_learner, sac.make_policy, sac.update_flops),
     "tqc": Algorithm(tqc.make_learner, tqc.make_policy, tqc.update_flops,
                      size_fields=("num_critics", "num_quantiles")),
+    "sdpg": Algorithm(sdpg.make_learner, sdpg.make_policy, sdpg.update_flops,
+                      size_fields=("num_quantiles",)),
 }
 """Name -> algorithm; `config.ALGORITHMS` names the same ones with their traced fields."""
 

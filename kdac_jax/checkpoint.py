@@ -48,8 +48,8 @@ def _quiet(level=absl_logging.ERROR):
 def _drop_closed_loop_reports() -> None:
     """Once per process that saves: after a failed write (a full disk, a file-size limit) Orbax's
     other write tasks report the same failure again, as tracebacks from threads and at garbage
-    collection, after the failure itself has been raised to the caller: asyncio's "Task exception
-    was never retrieved" for Orbax's serialisation tasks, and TensorStore's callbacks into the
+    collection, after the failure itself has been raised to the caller: asyncio's "Task (or
+    _GatheringFuture) exception was never retrieved" for Orbax's serialisation tasks, and TensorStore's callbacks into the
     closed event loop ("Event loop is closed", through sys.unraisablehook). Those two are dropped;
     every other report is kept."""
     hook = sys.unraisablehook
@@ -62,7 +62,7 @@ def _drop_closed_loop_reports() -> None:
 
     def orbax_task(record) -> bool:  # asyncio's message names the task's coroutine and its file
         message = record.getMessage()
-        return not (message.startswith("Task exception was never retrieved") and "orbax" in message)
+        return not ("exception was never retrieved" in message.splitlines()[0] and "orbax" in message)
 
     unraisable.drops_closed_loop_reports = True
     sys.unraisablehook = unraisable

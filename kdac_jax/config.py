@@ -24,7 +24,8 @@ FLOAT32_MAX = 3.4028234663852886e38
 FLOAT32_TINY = 1.1754943508222875e-38  # the smallest normal float32
 HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
-ALGORITHMS = {"kdac": ("k_start", "k_end", "eta"), "ddpg": (), "td3": (), "sac": (), "tqc": ()}
+ALGORITHMS = {"kdac": ("k_start", "k_end", "eta"), "ddpg": (), "td3": (), "sac": (), "tqc": (),
+              "sdpg": ()}
 """Algorithm name -> the fields its learner takes traced (`kdac_jax.algorithms` has the learners):
 what a sweep may vary, since the agents of one compiled program can differ only in those."""
 QUANTILE_HEADS = ("free", "monotone")
@@ -398,6 +399,11 @@ class KDACConfig:
         need(self.policy_delay >= 1, "policy_delay", "must be a positive integer")
         need(self.num_critics >= 1, "num_critics", "must be a positive integer")
         need(0.0 <= self.drop_share < 1.0, "drop_share", "must be in [0, 1)")
+        if self.algorithm == "tqc":  # tqc.dropped_per_critic: d = round(drop_share x N) of N atoms
+            dropped = round(self.drop_share * self.num_quantiles)
+            need(dropped < self.num_quantiles, "drop_share",
+                 f"must leave atoms in the target: round(drop_share x num_quantiles) = {dropped} "
+                 f"of num_quantiles={self.num_quantiles} per critic would be dropped")
         if self.algorithm in ("sac", "tqc"):  # a stochastic actor explores by sampling
             need(self.act_with == "online", "act_with",
                  f"must be online for algorithm={self.algorithm} (it has no target actor)")

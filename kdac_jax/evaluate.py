@@ -62,7 +62,7 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     import numpy as np
 
     from kdac_jax import checkpoint, config as config_lib
-    from kdac_jax.agent import TrainingCarry, eval_key, initial_key
+    from kdac_jax.agent import TrainingCarry, eval_key, initial_key, with_hyperparams
     from kdac_jax.trainer import make_train
 
     source, setting = _run_of(run_dir)
@@ -74,8 +74,9 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     # the learner's state (networks and optimisers) and the step count; not the buffer or the envs
     part = checkpoint.restore_part(source, step, {"train_state": shapes.train_state,
                                                   "env_steps": shapes.env_steps})
-    carry = TrainingCarry(train_state=part["train_state"], buffer=None, env_state=None, key=None,
-                          env_steps=jnp.asarray(part["env_steps"]))
+    carry = with_hyperparams(TrainingCarry(train_state=part["train_state"], buffer=None,
+                                           env_state=None, key=None,
+                                           env_steps=jnp.asarray(part["env_steps"])), config)
     if seed is None:
         key = eval_key(config, step)
     else:

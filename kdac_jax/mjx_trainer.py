@@ -96,24 +96,23 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
 
     if many:  # independent agents side by side in one program: a leading agent axis
         init, warmup = jax.vmap(init), jax.vmap(warmup)
-    carry_layout, chunk_layout, placement = {}, {}, None
+
+    def init_carry(key) -> TrainingCarry:  # the hparams along the agent axis, beside the vmapped init
+        return with_hyperparams(init(key), config)
+
+    carry_layout, chunk_layout = {}, {}
     if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
-        placement = replicated(mesh)
-        shardings = carry_shardings(with_hyperparams(jax.eval_shape(init, initial_key(config)), config), mesh)
-        carry_layout = {"out_shardings": shardings.replace(hparams=None)}
+        shardings = carry_shardings(jax.eval_shape(init_carry, initial_key(config)), mesh)
+        carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
     train_chunk = chunk_of(config.chunk_env_steps)
-    init_without_hparams = jax.jit(init, **carry_layout)
-
-    def init_carry(key) -> TrainingCarry:  # the hparams join outside the program: it does not hold them
-        return with_hyperparams(init_without_hparams(key), config, placement)
 
     def compile_chunk(carry, num_env_steps: int = config.chunk_env_steps):
         chunk = train_chunk if num_env_steps == config.chunk_env_steps else chunk_of(num_env_steps)
         return chunk.lower(carry).compile()
 
     evaluate = jax.jit(evaluate)
-    return Trainer(init=init_carry,
+    return Trainer(init=jax.jit(init_carry, **carry_layout),
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
                    train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate,

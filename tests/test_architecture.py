@@ -5,7 +5,7 @@ import ast
 import pathlib
 
 PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
-ORDER = ["config", "cuda_ffi", "cuda_sort", "fused_target", "losses", "networks", "replay_buffer", "host_envs", "envs", "learner", "kdac", "td3", "sac", "tqc", "algorithms",
+ORDER = ["config", "cuda_ffi", "cuda_sort", "fused_target", "losses", "networks", "replay_buffer", "host_envs", "envs", "learner", "kdac", "td3", "sac", "tqc", "sdpg", "algorithms",
          "evaluation", "sharding", "agent", "host_trainer", "mjx_trainer", "trainer", "checkpoint",
          "metrics_log", "run_dir", "records", "pacing", "runner", "api", "evaluate", "cli", "plots", "__init__"]
 

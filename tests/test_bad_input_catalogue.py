@@ -188,6 +188,8 @@ CASES = [
     ("eta_subnormal_in_float32", ["--eta", "1e-40"], "eta=1e-40 is invalid: must be 0 or at least 1.2e-38"),
     ("sac_alpha_zero_in_float32", ["--algorithm", "sac", "--init_alpha", "1e-45"],
      "init_alpha=1e-45 is invalid: must be 0 or at least 1.2e-38"),
+    ("tqc_dropping_every_atom", ["--algorithm", "tqc", "--num_quantiles", "2", "--drop_share", "0.9"],
+     "drop_share=0.9 is invalid: must leave atoms in the target: round(drop_share x num_quantiles) = 2"),
     ("policy_delay_past_int32", ["--algorithm", "td3", "--policy_delay", "3000000000"],
      "policy_delay=3000000000 is invalid: must be <= 2,147,483,647 in magnitude"),
     ("episode_length_past_int32", ["--episode_length", "3000000000"],

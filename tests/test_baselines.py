@@ -1,13 +1,13 @@
 """The baselines' math against NumPy references written from their papers, on fixed batches: DDPG
-and TD3 (td3.py), SAC (sac.py), TQC (tqc.py); and each learner's one update against those
-references recomputed from its own networks' outputs."""
+and TD3 (td3.py), SAC (sac.py), TQC (tqc.py), SDPG (sdpg.py); and each learner's one update
+against those references recomputed from its own networks' outputs."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import algorithms, networks, sac, td3, tqc
+from kdac_jax import algorithms, networks, sac, sdpg, td3, tqc
 from kdac_jax.config import make_config
 
 from conftest import random_transitions
@@ -151,6 +151,54 @@ def test_td3_steps_the_actor_and_targets_every_second_step_and_ddpg_every_step()
             state = new
 
 
+def test_sdpg_sample_target():
+    z_next, reward = RNG.normal(size=(B, 8)), RNG.normal(size=B)
+    discount = 0.99 * (RNG.random(B) > 0.3)
+    want = np.stack([[reward[b] + discount[b] * z for z in z_next[b]] for b in range(B)])
+    np.testing.assert_allclose(sdpg.sample_target(*map(jnp.asarray, (z_next, reward, discount))),
+                               want, rtol=1e-5, atol=1e-6)
+
+
+def test_sdpg_update_from_its_generator():
+    """SDPG's first update recomputed from its networks: the generator reads (s, a, eps_i), one
+    noise value per row, one sample out; the critic loss is the quantile Huber loss between the
+    *sorted* online samples and target samples drawn with fresh noise from the target networks;
+    the actor ascends the mean sample of the online critic after its step; targets Polyak."""
+    config, _, state, batch, key, new_state, metrics = first_update("sdpg")
+    n = config.num_quantiles
+    actor = networks.Actor(ACT, config.actor_hidden)
+    critic = networks.QuantileCritic(1, config.critic_hidden)
+
+    def generate(params, obs, action, k):  # one pass per noise value, as the paper's G(s, a, eps)
+        noise = np.asarray(jax.random.normal(k, (B, n)))
+        return np.stack([np.asarray(critic.apply(params, obs, np.concatenate(
+            [action, noise[:, i:i + 1]], -1)))[:, 0] for i in range(n)], axis=-1)
+    critic_key, actor_key = jax.random.split(key)
+    target_key, online_key = jax.random.split(critic_key)
+    next_action = np.asarray(actor.apply(state.target_actor_params, batch.next_obs))
+    discount = 0.99 * (1 - np.asarray(batch.terminated))
+    y = np.asarray(batch.reward)[:, None] + discount[:, None] * generate(
+        state.target_critic_params, batch.next_obs, next_action, target_key)
+    z = np.sort(generate(state.critic_params, batch.obs, np.asarray(batch.action), online_key), -1)
+    np.testing.assert_allclose(metrics["critic_loss"], np_huber_quantile_loss(z[None], y), rtol=1e-4)
+    # the actor's loss reads the online critic as its step left it, at the actor before its step
+    action = np.asarray(actor.apply(state.actor_params, batch.obs))
+    want = -np.mean(generate(new_state.critic_params, batch.obs, action, actor_key))
+    np.testing.assert_allclose(metrics["actor_loss"], want, rtol=1e-4)
+    moved = lambda a, b: any(bool(jnp.any(x != y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert moved(new_state.actor_params, state.actor_params)  # every step
+    for online, target, old in (("critic_params", "target_critic_params", "target_critic_params"),
+                                ("actor_params", "target_actor_params", "target_actor_params")):
+        for new_t, new_o, old_t in zip(*(jax.tree.leaves(getattr(x, f)) for x, f in (
+                (new_state, target), (new_state, online), (state, old)))):
+            np.testing.assert_allclose(new_t, 0.005 * new_o + 0.995 * old_t, rtol=1e-5, atol=1e-7)
+    # Q estimate: the mean of n samples, fixed noise (a function of the critic alone)
+    value = algorithms.make_learner(config, OBS, ACT).value
+    first = value(new_state, batch.obs, batch.action, jnp.int32(0), {})
+    np.testing.assert_array_equal(first, value(new_state, batch.obs, batch.action, jnp.int32(9), {}))
+    assert first.shape == (B,)
+
+
 @pytest.mark.parametrize("algorithm", ["sac", "tqc"])
 def test_soft_baselines_critic_loss_from_their_networks(algorithm):
     config, _, state, batch, key, new_state, metrics = first_update(algorithm, num_critics=3)
@@ -180,7 +228,7 @@ def test_soft_baselines_critic_loss_from_their_networks(algorithm):
     assert (float(new_state.log_alpha) > 0) == (entropy < -ACT)
 
 
-@pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac", "tqc"])
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac", "tqc", "sdpg"])
 def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     config = baseline_config(algorithm)
     learner = algorithms.make_learner(config, OBS, ACT)
@@ -195,7 +243,7 @@ def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     assert learner.value(state, obs, first, jnp.int32(0), {}).shape == (B,)
 
 
-@pytest.mark.parametrize("algorithm", ["kdac", "ddpg", "td3", "sac", "tqc"])
+@pytest.mark.parametrize("algorithm", ["kdac", "ddpg", "td3", "sac", "tqc", "sdpg"])
 def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
     """matmul_dtype=bfloat16: every matrix product of an update (forward and backward, targets
     included) takes bfloat16 operands and a float32 result; the update's losses and new

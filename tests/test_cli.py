@@ -89,3 +89,19 @@ def test_compilation_cache_is_written_then_reused(tmp_path):
     assert second.returncode == 0, second.stderr
     assert sorted(p.name for p in cache.iterdir()) == entries  # every program came from the cache
     assert second.stdout.strip().splitlines()[-1].startswith("done: 600 env steps")
+
+
+def test_default_run_names_tell_algorithms_apart(monkeypatch, tmp_path):
+    """Five point_mass runs of five algorithms get five names that say which is which."""
+    import time
+
+    from kdac_jax import run_dir as run_dir_lib
+    from kdac_jax.config import ALGORITHMS, make_config
+
+    monkeypatch.setattr(time, "strftime", lambda fmt: "20261218-000000")
+    names = []
+    for algorithm in ALGORITHMS:
+        config = make_config({"env": "point_mass", "algorithm": algorithm, "output_dir": str(tmp_path / algorithm)})
+        names.append(run_dir_lib.new_run_dir(config).name)
+        run_dir_lib.release(tmp_path / algorithm / names[-1])
+    assert names == [f"{a}-point_mass-s0-20261218-000000" for a in ALGORITHMS]

@@ -27,7 +27,8 @@ from conftest import tiny_config
      "actor_hidden": (64, 64)},
     {"kl_regularization": False},
     {"algorithm": "ddpg"}, {"algorithm": "td3"}, {"algorithm": "sac"}, {"algorithm": "tqc"},
-], ids=["paper", "reduced", "no_kl", "ddpg", "td3", "sac", "tqc"])
+    {"algorithm": "sdpg"},
+], ids=["paper", "reduced", "no_kl", "ddpg", "td3", "sac", "tqc", "sdpg"])
 def test_update_flops_is_close_to_the_compilers_count(overrides):
     config = make_config({"env": "ant", **overrides})
     obs_size, action_size, batch = 27, 8, config.batch_size
