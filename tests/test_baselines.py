@@ -1,6 +1,19 @@
 """The baselines' math against NumPy references written from their papers, on fixed batches: DDPG
 and TD3 (td3.py), SAC (sac.py), TQC (tqc.py), SDPG (sdpg.py); and each learner's one update
-against those references recomputed from its own networks' outputs."""
+against those references recomputed from its own networks' outputs.
+
+Planted bugs run against this module (2026-12-18; each edit undone after), and the test that
+failed for each:
+- SAC's actor ascending the max of its twin critics, or its first critic alone, instead of their
+  min; TQC's actor ascending one critic's atoms instead of all; SAC's actor on the target critics;
+  SAC's Polyak step from the critics before their step:
+  test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them[sac / tqc];
+- DDPG/TD3's actor on the target critic; the target actor never updated:
+  test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them[ddpg];
+- SAC's temperature fixed at 1 inside the target: test_soft_baselines_critic_loss_from_their_networks[sac];
+- SDPG's actor on the critic before its step; SDPG's loss without the sort:
+  test_sdpg_update_from_its_generator.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -201,7 +214,8 @@ def test_sdpg_update_from_its_generator():
 
 @pytest.mark.parametrize("algorithm", ["sac", "tqc"])
 def test_soft_baselines_critic_loss_from_their_networks(algorithm):
-    config, _, state, batch, key, new_state, metrics = first_update(algorithm, num_critics=3)
+    config, _, state, batch, key, new_state, metrics = first_update(algorithm, num_critics=3,
+                                                                   init_alpha=0.5)
     num_critics, outputs = (2, 1) if algorithm == "sac" else (3, 8)
     actor = networks.GaussianActor(ACT, config.actor_hidden)
     critic = networks.CriticEnsemble(num_critics, outputs, config.critic_hidden)
@@ -226,6 +240,50 @@ def test_soft_baselines_critic_loss_from_their_networks(algorithm):
     # the temperature steps along -mean(log pi + H): up while the entropy is below -|A|
     entropy = float(metrics["entropy"])
     assert (float(new_state.log_alpha) > 0) == (entropy < -ACT)
+
+
+def _polyak_of(new_online, old_target, tau=0.005):
+    return jax.tree.map(lambda o, t: tau * o + (1 - tau) * t, new_online, old_target)
+
+
+def _assert_trees_close(a, b, **tolerance):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(x, y, **{"rtol": 1e-5, "atol": 1e-7, **tolerance})
+
+
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac", "tqc"])
+def test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them(algorithm):
+    """Each baseline's actor loss recomputed from its networks: the online critics as their step
+    left them (not the targets, not before the step), combined as its paper says (DDPG, TD3: Q_1;
+    SAC: the min of the two; TQC: the mean of every atom), with the temperature itself (0.5 here,
+    not 1); the target critics and the target actor are Polyak averages of the stepped online ones
+    (TD3 on its delayed step)."""
+    overrides = {"num_critics": 3, "init_alpha": 0.5} if algorithm in ("sac", "tqc") else {}
+    config = baseline_config(algorithm, **overrides)
+    learner = algorithms.make_learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    state = state.replace(target_critic_params=jax.tree.map(lambda x: 0.9 * x, state.critic_params),
+                          grad_steps=jnp.int32(1))  # TD3's delayed step
+    if hasattr(state, "target_actor_params"):
+        state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
+    batch, key = make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
+    new, metrics = jax.jit(learner.update)(state, batch, key, jnp.int32(0), {})
+    if algorithm in ("ddpg", "td3"):
+        critic = networks.CriticEnsemble(1 if algorithm == "ddpg" else 2, 1, config.critic_hidden)
+        action = networks.Actor(ACT, config.actor_hidden).apply(state.actor_params, batch.obs)
+        want = -np.mean(np.asarray(critic.apply(new.critic_params, batch.obs, action))[0, :, 0])
+        _assert_trees_close(new.target_actor_params, _polyak_of(new.actor_params, state.target_actor_params))
+    else:
+        num_critics, outputs = (2, 1) if algorithm == "sac" else (3, 8)
+        critic = networks.CriticEnsemble(num_critics, outputs, config.critic_hidden)
+        actor = networks.GaussianActor(ACT, config.actor_hidden)
+        _, actor_key = jax.random.split(key)
+        action, log_prob = networks.sample_squashed(*actor.apply(state.actor_params, batch.obs), actor_key)
+        q = np.asarray(critic.apply(new.critic_params, batch.obs, action))
+        estimate = q[..., 0].min(axis=0) if algorithm == "sac" else q.mean(axis=(0, 2))
+        want = np.mean(0.5 * np.asarray(log_prob) - estimate)
+    np.testing.assert_allclose(metrics["actor_loss"], want, rtol=1e-4, atol=1e-6)
+    _assert_trees_close(new.target_critic_params, _polyak_of(new.critic_params, state.target_critic_params))
 
 
 @pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac", "tqc", "sdpg"])
