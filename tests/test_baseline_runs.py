@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from kdac_jax import checkpoint, evaluate, runner
-from kdac_jax.config import make_config
+from kdac_jax.config import ALGORITHMS, make_config
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import initial_key, make_train
 
 from test_trainer import random_policy_return
 
-BASELINES = ("ddpg", "td3", "sac", "tqc", "sdpg")
+BASELINES = tuple(name for name in ALGORITHMS if name != "kdac")  # every registered baseline
 POINT_MASS_STEPS = {"sdpg": 12_000}  # SDPG's generator learns point_mass later (about 8k steps)
-CARTPOLE = ("ddpg", "td3", "sac", "tqc")  # SDPG reached 55 of cartpole at 24k steps, not yet the margin
+CARTPOLE = tuple(name for name in BASELINES if name != "sdpg")  # SDPG reached 55 of cartpole at 24k steps, not yet the margin
 TIMING_KEYS = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
 LEARNING = dict(num_envs=8, warmup_steps=1000, batch_size=64, actor_hidden=(64, 64),
                 critic_hidden=(64, 64), num_quantiles=8, update_ratio=0.5, log_every=1000,

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from kdac_jax import algorithms, networks, sac, sdpg, td3, tqc
-from kdac_jax.config import make_config
+from kdac_jax.config import ALGORITHMS, make_config
 
 from conftest import random_transitions
 
@@ -286,7 +286,7 @@ def test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them
     _assert_trees_close(new.target_critic_params, _polyak_of(new.critic_params, state.target_critic_params))
 
 
-@pytest.mark.parametrize("algorithm", ["ddpg", "td3", "sac", "tqc", "sdpg"])
+@pytest.mark.parametrize("algorithm", [name for name in ALGORITHMS if name != "kdac"])
 def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     config = baseline_config(algorithm)
     learner = algorithms.make_learner(config, OBS, ACT)
@@ -301,7 +301,7 @@ def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     assert learner.value(state, obs, first, jnp.int32(0), {}).shape == (B,)
 
 
-@pytest.mark.parametrize("algorithm", ["kdac", "ddpg", "td3", "sac", "tqc", "sdpg"])
+@pytest.mark.parametrize("algorithm", list(ALGORITHMS))
 def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
     """matmul_dtype=bfloat16: every matrix product of an update (forward and backward, targets
     included) takes bfloat16 operands and a float32 result; the update's losses and new
