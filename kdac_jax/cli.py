@@ -32,12 +32,21 @@ def _metavar(name: str, default) -> str:
     return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}[type(default)]
 
 
-def _env_asked(argv) -> str:
-    """The --env of a command line (the default's when none is given), read before the full parse
-    so that --help can show that env's preset values."""
+def _presets_asked(argv) -> tuple[str, str]:
+    """The --env and --algorithm of a command line (the defaults where not given), read before the
+    full parse so that --help can show their presets' values."""
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     early.add_argument("--env", default=config_lib.KDACConfig().env)
-    return early.parse_known_args(argv)[0].env
+    early.add_argument("--algorithm", default=config_lib.KDACConfig().algorithm)
+    asked = early.parse_known_args(argv)[0]
+    return asked.env, asked.algorithm
+
+
+def _preset(path) -> dict:
+    try:
+        return config_lib.load_yaml(path) if path.is_file() else {}
+    except config_lib.ConfigError:  # a damaged preset is reported when the run loads it
+        return {}
 
 
 def _shown(value) -> str:
@@ -46,9 +55,10 @@ def _shown(value) -> str:
     return str(value).lower() if isinstance(value, bool) else repr(value)
 
 
-def build_parser(env: str | None = None) -> argparse.ArgumentParser:
-    """The train.py parser; --help shows each field's default and, where `env`'s preset sets it,
-    the preset's value (`default 64; point_mass preset: 8`)."""
+def build_parser(env: str | None = None, algorithm: str | None = None) -> argparse.ArgumentParser:
+    """The train.py parser; --help shows each field's default and, where `env`'s or `algorithm`'s
+    preset sets it, the preset's value (`default 64; point_mass preset: 8`, `default 'target';
+    td3 preset: 'online'`)."""
     parser = argparse.ArgumentParser(
         prog="train.py", allow_abbrev=False,
         description="Train KDAC or a baseline (--algorithm) on MJX, gymnasium or local environments. "
@@ -66,12 +76,9 @@ def build_parser(env: str | None = None) -> argparse.ArgumentParser:
     docs = config_lib.field_docs()
     defaults = config_lib.KDACConfig()
     in_presets = config_lib.preset_fields()
-    env = env or defaults.env
-    try:
-        path = config_lib.preset_path(env)
-        preset = config_lib.load_yaml(path) if path.is_file() else {}
-    except config_lib.ConfigError:  # a damaged preset is reported when the run loads it
-        preset = {}
+    env, algorithm = env or defaults.env, algorithm or defaults.algorithm
+    preset = _preset(config_lib.preset_path(env))
+    algorithm_preset = _preset(config_lib.CONFIG_DIR / "algorithms" / f"{algorithm}.yaml")
     starts = dict((first, title) for title, first in HELP_GROUPS)
     group = parser
     for name in config_lib.field_names():
@@ -83,6 +90,8 @@ def build_parser(env: str | None = None) -> argparse.ArgumentParser:
             note += f"; {env} preset: {_shown(preset[name])}"
         elif name in in_presets:
             note += "; set by some presets"
+        if name in algorithm_preset and name != "algorithm":  # read after the env's: it wins
+            note += f"; {algorithm} preset: {_shown(algorithm_preset[name])}"
         group.add_argument(f"--{name}", metavar=_metavar(name, default), default=None,
                            help=f"{docs.get(name, '')} ({note})")
     return parser
@@ -94,7 +103,7 @@ def parse_overrides(args) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = build_parser(_env_asked(sys.argv[1:] if argv is None else argv))
+    parser = build_parser(*_presets_asked(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     import jax
     from absl import logging as absl_logging

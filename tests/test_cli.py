@@ -105,3 +105,10 @@ def test_default_run_names_tell_algorithms_apart(monkeypatch, tmp_path):
         names.append(run_dir_lib.new_run_dir(config).name)
         run_dir_lib.release(tmp_path / algorithm / names[-1])
     assert names == [f"{a}-point_mass-s0-20261218-000000" for a in ALGORITHMS]
+
+
+def test_help_with_an_algorithm_shows_its_preset_values():
+    text = " ".join(run_cli("--algorithm", "td3", "--help").stdout.split())
+    assert "(default 'target'; td3 preset: 'online')" in text  # act_with
+    assert "(default 0.0; td3 preset: 0.1)" in text  # explore_noise
+    assert "td3 preset" not in " ".join(run_cli("--help").stdout.split())
