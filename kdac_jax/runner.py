@@ -358,6 +358,9 @@ def write_failure(err: BaseException) -> str | None:
     if isinstance(err, OSError):
         return err.strerror or str(err)
     text = str(err)
+    if isinstance(err, jax.errors.JaxRuntimeError) or not any(
+            said in text for said in ("Error writing", "Failed writing", "Failed to write")):
+        return None  # e.g. device memory exhausted (also RESOURCE_EXHAUSTED): not a write
     for marker, reason in (("RESOURCE_EXHAUSTED", "no space left on the device"),
                            ("No space left", "no space left on the device"),
                            ("OUT_OF_RANGE", "a file grew past the file-size limit"),

@@ -395,3 +395,17 @@ def test_the_first_stop_says_what_a_second_one_keeps(capsys, saved, says):
             in capsys.readouterr().err
     finally:
         stop.restore()
+
+
+def test_write_failures_are_told_from_other_errors():
+    """Orbax's failed writes read as write failures; a device running out of memory (XLA's
+    RESOURCE_EXHAUSTED too) or any other error does not, so its own message reaches the user."""
+    full = ValueError('RESOURCE_EXHAUSTED: Error writing "buffer.obs/0.0" in OCDBT database at local '
+                      'file "/d/checkpoints/1400.orbax-checkpoint-tmp/": No space left on device')
+    big = ValueError('OUT_OF_RANGE: Error writing "x" ...: Failed to write 228 bytes to file 17: File too large')
+    assert runner.write_failure(full) == "no space left on the device"
+    assert runner.write_failure(big) == "a file grew past the file-size limit"
+    assert runner.write_failure(OSError(errno.ENOSPC, "No space left on device")) == "No space left on device"
+    device = jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 4.0GiB")
+    assert runner.write_failure(device) is None and cli.is_out_of_memory(device)
+    assert runner.write_failure(RuntimeError("my callback broke")) is None
