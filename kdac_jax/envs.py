@@ -5,26 +5,46 @@ here the transition keeps the true s' and finished environments get a fresh rand
 """
 
 import contextlib
+import functools
 import io
 import warnings
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
-
-# mujoco.mjx prints "Failed to import warp" twice at import when its optional Warp backend (which
-# this package does not use) is not installed; that line is noise at every start, so it is dropped.
-with contextlib.redirect_stdout(io.StringIO()):
-    from brax import envs as brax_envs
-    from brax.envs.base import Env, State
 
 from kdac_jax.config import ConfigError, is_host_env
 from kdac_jax.host_envs import host_env_sizes, make_gym_env
 from kdac_jax.replay_buffer import Transition
 
 
-class LocalEnv(Env):
-    """A brax `Env` written in plain JAX (no physics pipeline), sized by two class attributes."""
+@functools.cache
+def _brax_envs():
+    """brax.envs, imported on first use (a run on the local envs never imports brax or MJX: about
+    1.5 s of every start). mujoco.mjx prints "Failed to import warp" twice at import when its
+    optional Warp backend (which this package does not use) is not installed; that line is noise at
+    every start, so it is dropped."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        from brax import envs as brax_envs
+    return brax_envs
+
+
+@struct.dataclass
+class State:
+    """A local env's state, with the fields (and so the checkpoint layout) of brax's env State."""
+
+    pipeline_state: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict = struct.field(default_factory=dict)
+    info: dict = struct.field(default_factory=dict)
+
+
+class LocalEnv:
+    """An env written in plain JAX (no physics pipeline) with brax's Env interface (reset, step,
+    observation_size, action_size, backend), sized by two class attributes."""
 
     OBS_SIZE: int
     ACTION_SIZE: int
@@ -102,13 +122,15 @@ LOCAL_ENVS = {"point_mass": PointMass, "cartpole": CartPole}
 
 
 def available_envs() -> list[str]:
-    return sorted(set(brax_envs._envs) | set(LOCAL_ENVS))
+    return sorted(set(_brax_envs()._envs) | set(LOCAL_ENVS))
 
 
-def make_env(name: str, backend: str = "mjx") -> Env:
-    """A single (unbatched) environment by name; unknown names list the available ones."""
+def make_env(name: str, backend: str = "mjx"):
+    """A single (unbatched) environment by name (a brax `Env`, or a `LocalEnv`); unknown names
+    list the available ones."""
     if name in LOCAL_ENVS:
         return LOCAL_ENVS[name]()
+    brax_envs = _brax_envs()
     if name not in brax_envs._envs:
         raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}")
     with warnings.catch_warnings():  # brax's loader says brax itself is unmaintained; we use MJX
@@ -120,12 +142,12 @@ def check_env_name(name: str) -> None:
     """Raises ConfigError for an env that cannot be made (a `gym:` one is built once to check)."""
     if is_host_env(name):
         make_gym_env(name, episode_length=1).close()
-    elif name not in available_envs():
+    elif name not in LOCAL_ENVS and name not in available_envs():
         raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}, "
                           f"or gym:<id> for a gymnasium env (e.g. gym:HalfCheetah-v5)")
 
 
-def observation_size(env: Env) -> int:
+def observation_size(env) -> int:
     """The env's observation size from the shapes of a traced reset.
 
     Brax's `env.observation_size` runs `reset` eagerly, op by op, which compiles about a thousand
@@ -144,9 +166,10 @@ def env_sizes(config) -> tuple[int, int]:
 
 @struct.dataclass
 class EnvState:
-    """Batched environment carry: brax state, per-env episode counters, reset key."""
+    """Batched environment carry: brax state (a local env's `State`), per-env episode counters,
+    reset key."""
 
-    brax_state: State
+    brax_state: Any
     episode_step: jax.Array
     episode_return: jax.Array
     key: jax.Array
@@ -162,7 +185,7 @@ class EpisodeStats:
 
 @struct.dataclass
 class VectorEnv:
-    env: Env = struct.field(pytree_node=False)
+    env: Any = struct.field(pytree_node=False)  # a brax Env or a LocalEnv
     num_envs: int = struct.field(pytree_node=False)
     episode_length: int = struct.field(pytree_node=False)
 
@@ -174,7 +197,7 @@ class VectorEnv:
     def action_size(self) -> int:
         return self.env.action_size
 
-    def _reset_all(self, key) -> State:
+    def _reset_all(self, key):
         return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
 
     def reset(self, key) -> EnvState:

@@ -58,3 +58,18 @@ def test_unknown_env_lists_available():
     with pytest.raises(ConfigError, match="available: .*ant.*point_mass"):
         make_env("antt")
     assert {"ant", "halfcheetah", "walker2d", "point_mass"} <= set(available_envs())
+
+
+def test_a_local_env_run_never_imports_brax():
+    """point_mass and cartpole are plain JAX: a run on them starts without brax and MJX (about
+    1.5 s of every start), and brax comes in only when a brax env is asked for."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from kdac_jax import api, config, runner, envs\n"
+            "c = config.make_config({'env': 'point_mass'}); envs.check_env_name(c.env)\n"
+            "envs.make_vector_env(c).reset(__import__('jax').random.PRNGKey(0))\n"
+            "assert 'brax' not in sys.modules and 'mujoco' not in sys.modules, 'imported'\n"
+            "envs.make_env('ant'); assert 'brax' in sys.modules\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
