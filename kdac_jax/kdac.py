@@ -16,8 +16,8 @@ import optax
 from kdac_jax import cuda_sort, fused_target, losses
 from kdac_jax.config import setting_label
 from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
-                              actor_critic_flops, adam_step, deterministic_act,
-                              deterministic_policy, init_actor_critic, polyak)
+                              actor_critic_finite_parts, actor_critic_flops, adam_step,
+                              deterministic_act, deterministic_policy, init_actor_critic, polyak)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -238,10 +238,6 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         """Q_clip(s, a) at the run's current K (eqs. 22, 24)."""
         return kdac.q_clip(state.critic_params, obs, action, clipped_at(config, env_steps, hparams))
 
-    def finite_parts(state: ActorCriticState, metrics):
-        return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
-                "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
-
     return Learner(init=kdac.init, update=update, act=deterministic_act(config, kdac.policy),
-                   policy=kdac.policy.apply, value=value, finite_parts=finite_parts,
+                   policy=kdac.policy.apply, value=value, finite_parts=actor_critic_finite_parts,
                    last_metrics=("num_clipped",), obs_size=obs_size, action_size=action_size)

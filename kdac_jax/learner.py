@@ -87,6 +87,13 @@ def init_actor_critic(key, policy: Policy, critic: nn.Module, actor_opt, critic_
                             grad_steps=jnp.zeros((), jnp.int32))
 
 
+def actor_critic_finite_parts(state: ActorCriticState, metrics) -> dict:
+    """What must stay finite in an `ActorCriticState` learner (KDAC, DDPG, TD3, SDPG): each loss
+    with its online and target networks."""
+    return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
+            "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
+
+
 def deterministic_policy(config, action_size: int) -> Policy:
     """The MLP actor with tanh output of KDAC, DDPG and TD3, sized from the config."""
     actor = Actor(action_size, tuple(config.actor_hidden), config.actor_layer_norm, config.matmul_dtype)

@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import optax
 
 from kdac_jax import losses
-from kdac_jax.learner import (ActorCriticState, Learner, action_saturation, adam_step,
-                              deterministic_act, deterministic_policy, init_actor_critic, mlp_flops,
-                              polyak)
+from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
+                              actor_critic_finite_parts, adam_step, deterministic_act,
+                              deterministic_policy, init_actor_critic, mlp_flops, polyak)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -119,10 +119,6 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         return jnp.mean(generate(state.critic_params, obs, action, jax.random.PRNGKey(VALUE_KEY)),
                         axis=-1)
 
-    def finite_parts(state: ActorCriticState, metrics):
-        return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
-                "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
-
     return Learner(init=init, update=update, act=deterministic_act(config, policy),
-                   policy=policy.apply, value=value, finite_parts=finite_parts, last_metrics=(),
+                   policy=policy.apply, value=value, finite_parts=actor_critic_finite_parts, last_metrics=(),
                    obs_size=obs_size, action_size=action_size)

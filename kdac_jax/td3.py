@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from kdac_jax.learner import (ActorCriticState, Learner, action_saturation, actor_critic_flops,
-                              adam_step, deterministic_act, deterministic_policy,
-                              init_actor_critic, polyak)
+from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
+                              actor_critic_finite_parts, actor_critic_flops, adam_step,
+                              deterministic_act, deterministic_policy, init_actor_critic, polyak)
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.replay_buffer import Transition
 
@@ -107,12 +107,8 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         """Q_1(s, a), the critic the actor ascends."""
         return q_values(state.critic_params, obs, action)[0]
 
-    def finite_parts(state: ActorCriticState, metrics):
-        return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
-                "actor": (metrics["actor_loss"], state.actor_params, state.target_actor_params)}
-
     return Learner(init=init, update=update, act=deterministic_act(config, policy),
-                   policy=policy.apply, value=value, finite_parts=finite_parts, last_metrics=(),
+                   policy=policy.apply, value=value, finite_parts=actor_critic_finite_parts, last_metrics=(),
                    obs_size=obs_size, action_size=action_size)
 
 
