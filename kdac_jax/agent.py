@@ -13,7 +13,7 @@ from flax import struct
 
 from kdac_jax import replay_buffer
 from kdac_jax.envs import EnvState, VectorEnv
-from kdac_jax.learner import Learner
+from kdac_jax.learner import Learner, Step
 from kdac_jax.sharding import split_along_devices
 
 
@@ -82,8 +82,10 @@ class Agent:
     (both return the carry's next key rather than the carry: on the host path a jitted function
     that returned the undonated carry would copy the whole replay buffer every env step);
     - `store(carry, transition) -> carry`: into the replay buffer, counting env steps;
-    - `learn(carry, update_key) -> (carry, metrics)`: `updates_per_env_step` gradient
-      steps on batches from the buffer, at the carry's step count and hyperparameters;
+    - `learn(carry, update_key, env_steps=None) -> (carry, metrics)`: `updates_per_env_step`
+      gradient steps on batches from the buffer, at the carry's hyperparameters and the step count
+      `env_steps` (the carry's where None; with agents vmapped, the trainer passes the count they
+      share unbatched, so that the learner's branches on it stay branches: `learner.Step`);
     - `value(carry, obs, action) -> [B]`: the learner's Q estimate at the carry's step count.
     The carry's `hparams` are one agent's traced hyperparameters (`member_hyperparams`, scalars).
     """
@@ -120,12 +122,15 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
             buffer = replay_buffer.insert(carry.buffer, transition)
         return carry.replace(buffer=buffer, env_steps=carry.env_steps + config.num_envs)
 
-    def sgd_step(train_state, batch, key, env_steps, hparams):
+    def sgd_step(train_state, batch, key, step, hparams):
         if mesh is not None:  # each device computes the loss of its part of the batch
             batch = jax.lax.with_sharding_constraint(batch, split_along_devices(mesh))
-        return learner.update(train_state, batch, key, env_steps, hparams)
+        return learner.update(train_state, batch, key, step, hparams)
 
-    def learn(carry: TrainingCarry, update_key):
+    def learn(carry: TrainingCarry, update_key, env_steps=None):
+        env_steps = carry.env_steps if env_steps is None else env_steps
+        # the gradient steps before this env step's: those of the vectorised steps since the warmup
+        first = (env_steps // config.num_envs - config.warmup_env_steps - 1) * config.updates_per_env_step
         sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(
             jax.random.split(update_key, config.updates_per_env_step)), 1, 0)
         # All of this env step's batches are drawn up front (the buffer does not change between
@@ -134,8 +139,8 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
             batches = jax.vmap(lambda k: replay_buffer.sample(carry.buffer, k, config.batch_size))(
                 sample_keys)
         train_state, metrics = jax.lax.scan(
-            lambda ts, xs: sgd_step(ts, *xs, carry.env_steps, carry.hparams), carry.train_state,
-            (batches, update_keys))
+            lambda ts, xs: sgd_step(ts, xs[0], xs[1], Step(env_steps, first + xs[2]), carry.hparams),
+            carry.train_state, (batches, update_keys, jnp.arange(config.updates_per_env_step)))
         # a step's metric: the mean over its gradient steps, or the last of the learner's last_metrics
         return carry.replace(train_state=train_state), {
             name: value[-1] if name in learner.last_metrics else jnp.mean(value)

@@ -17,7 +17,7 @@ from kdac_jax import cuda_sort, fused_target, losses
 from kdac_jax.config import setting_label
 from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
                               actor_critic_finite_parts, actor_critic_flops, adam_step,
-                              deterministic_act, deterministic_policy, init_actor_critic, polyak)
+                              deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -229,8 +229,8 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     """KDAC as the trainers' `Learner`: each gradient step at eq. 23's K for the step count."""
     kdac = make_kdac(config, obs_size, action_size)
 
-    def update(state: ActorCriticState, batch: Transition, key, env_steps, hparams):
-        num_clipped = clipped_at(config, env_steps, hparams)
+    def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
+        num_clipped = clipped_at(config, step.env_steps, hparams)
         state, metrics = kdac.step(state, batch, key, num_clipped, hparams["eta"])
         return state, {**metrics, "num_clipped": num_clipped}
 

@@ -37,9 +37,10 @@ class Learner:
     """The pure functions of one algorithm, as the trainers use them.
 
     - `init(key) -> state`;
-    - `update(state, batch, key, env_steps, hparams) -> (state, metrics)`: one gradient step
-      (the trainers scan over it); `env_steps` is the run's step count (for schedules), `hparams`
-      one agent's traced hyperparameters, a dict of float32 scalars named in `config.ALGORITHMS`;
+    - `update(state, batch, key, step, hparams) -> (state, metrics)`: one gradient step (the
+      trainers scan over it); `step` (a `Step`) says where it is in the run, for schedules (eq.
+      23's K, TD3's delay), `hparams` one agent's traced hyperparameters, a dict of float32 scalars
+      named in `config.ALGORITHMS`;
     - `act(state, obs, key) -> action`: the action that collects experience (with its exploration);
     - `policy(actor_params, obs) -> action`: the deterministic policy (evaluation, notebooks);
     - `value(state, obs, action, env_steps, hparams) -> [B]`: the learner's own estimate of
@@ -57,6 +58,23 @@ class Learner:
     last_metrics: tuple[str, ...]
     obs_size: int
     action_size: int
+
+
+@struct.dataclass
+class Step:
+    """Where a gradient step is in the run: the same for every agent of a program, so the trainers
+    pass it unbatched (outside the agents' `vmap`) and a learner's branch on it (`lax.cond`, e.g.
+    TD3's delayed actor step) stays a branch that runs one side, where a branch on a value of each
+    agent's state would become a select that computes both sides for every agent."""
+
+    env_steps: jax.Array
+    """Environment steps so far, this vectorised step's included (int32): eq. 23's t."""
+    grad_steps: jax.Array
+    """Gradient steps taken before this one (int32): 0 for the run's first."""
+
+    @classmethod
+    def at(cls, env_steps: int = 0, grad_steps: int = 0) -> "Step":
+        return cls(jnp.int32(env_steps), jnp.int32(grad_steps))
 
 
 @struct.dataclass

@@ -68,21 +68,26 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         carry, _ = jax.lax.scan(random_step, carry, None, length=config.warmup_env_steps)
         return carry
 
-    def env_step(carry: TrainingCarry, _):
+    def env_step(state, _):
+        carry, env_steps = state  # env_steps: the count the agents share, unbatched (`learner.Step`)
         key, action, update_key = agent.act(carry, carry.env_state.brax_state.obs)
         carry, transition, stats = collect(carry.replace(key=key), action)
-        carry, metrics = agent.learn(agent.store(carry, transition), update_key)
+        env_steps = env_steps + config.num_envs
+        carry, metrics = agent.learn(agent.store(carry, transition), update_key, env_steps)
         metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
-        return carry, metrics
+        return (carry, env_steps), metrics
 
     def chunk_of(length: int):
-        def agent_chunk(carry: TrainingCarry):
-            carry, per_step = jax.lax.scan(env_step, carry, None, length=length)
+        def agent_chunk(carry: TrainingCarry, env_steps):
+            (carry, _), per_step = jax.lax.scan(env_step, (carry, env_steps), None, length=length)
             return carry, chunk_metrics(learner, carry, per_step)
 
         def train_chunk(carry: TrainingCarry):
             on_trace("train_chunk")
-            return (jax.vmap(agent_chunk) if many else agent_chunk)(carry)
+            if not many:
+                return agent_chunk(carry, carry.env_steps)
+            # every agent is at the same step: its count enters the vmap unbatched
+            return jax.vmap(agent_chunk, in_axes=(0, None))(carry, carry.env_steps[0])
 
         return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
 
@@ -97,14 +102,22 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     if many:  # independent agents side by side in one program: a leading agent axis
         init, warmup = jax.vmap(init), jax.vmap(warmup)
 
-    def init_carry(key) -> TrainingCarry:  # the hparams along the agent axis, beside the vmapped init
-        return with_hyperparams(init(key), config)
-
-    carry_layout, chunk_layout = {}, {}
+    carry_layout, chunk_layout, init_layout = {}, {}, {}
     if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
-        shardings = carry_shardings(jax.eval_shape(init_carry, initial_key(config)), mesh)
+        shapes = with_hyperparams(jax.eval_shape(init, initial_key(config)), config)
+        shardings = carry_shardings(shapes, mesh)
         carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
+        init_layout = {"out_shardings": shardings.replace(hparams=None)}
+    compiled_init = jax.jit(init, **init_layout)
+
+    def init_carry(key) -> TrainingCarry:
+        # the hparams are attached after the compiled init, not made inside it, so that the init
+        # program holds no run's values (another total_steps, eta or K shares it)
+        carry = with_hyperparams(compiled_init(key), config)
+        if mesh is None:
+            return carry
+        return carry.replace(hparams=jax.device_put(carry.hparams, replicated(mesh)))
     train_chunk = chunk_of(config.chunk_env_steps)
 
     def compile_chunk(carry, num_env_steps: int = config.chunk_env_steps):
@@ -112,7 +125,7 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         return chunk.lower(carry).compile()
 
     evaluate = jax.jit(evaluate)
-    return Trainer(init=jax.jit(init_carry, **carry_layout),
+    return Trainer(init=init_carry,
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
                    train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate,

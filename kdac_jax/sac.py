@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from kdac_jax.learner import Learner, Policy, action_saturation, actor_critic_flops, adam_step, polyak
+from kdac_jax.learner import (Learner, Policy, Step, action_saturation, actor_critic_flops, adam_step,
+                              polyak)
 from kdac_jax.networks import CriticEnsemble, GaussianActor, sample_squashed
 from kdac_jax.replay_buffer import Transition
 
@@ -116,7 +117,7 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
         q = soft.estimate(critic.apply(critic_params, obs, action))
         return jnp.mean(alpha * log_prob - q), (log_prob, action)
 
-    def update(state: SoftState, batch: Transition, key, env_steps, hparams):
+    def update(state: SoftState, batch: Transition, key, step: Step, hparams):
         critic_key, actor_key = jax.random.split(key)
         (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, state, batch, critic_key)

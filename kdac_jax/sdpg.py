@@ -25,7 +25,7 @@ import optax
 from kdac_jax import losses
 from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, adam_step, deterministic_act,
-                              deterministic_policy, init_actor_critic, mlp_flops, polyak)
+                              deterministic_policy, init_actor_critic, mlp_flops, polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -96,7 +96,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         return -jnp.mean(generate(critic_params, obs, action, key)), {
             "action_saturation": action_saturation(action)}
 
-    def update(state: ActorCriticState, batch: Transition, key, env_steps, hparams):
+    def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
         critic_key, actor_key = jax.random.split(key)
         (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, state, batch, critic_key)

@@ -19,7 +19,7 @@ import optax
 
 from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, actor_critic_flops, adam_step,
-                              deterministic_act, deterministic_policy, init_actor_critic, polyak)
+                              deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.replay_buffer import Transition
 
@@ -79,7 +79,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         q = q_values(critic_params, obs, action)[0]  # Q_1, as TD3 (and DDPG's only critic)
         return -jnp.mean(q), {"action_saturation": action_saturation(action)}
 
-    def update(state: ActorCriticState, batch: Transition, key, env_steps, hparams):
+    def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
         (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, state, batch, key)
         critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
@@ -98,7 +98,8 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
                 target_actor_params=polyak(config, actor_params, state.target_actor_params),
                 target_critic_params=polyak(config, state.critic_params, state.target_critic_params))
 
-        delayed = state.grad_steps % policy_delay == policy_delay - 1
+        # on the step count every agent shares: one side runs, also with agents vmapped (`Step`)
+        delayed = step.grad_steps % policy_delay == policy_delay - 1
         state = jax.lax.cond(delayed, actor_and_targets, lambda s: s, state)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
         return state.replace(grad_steps=state.grad_steps + 1), metrics

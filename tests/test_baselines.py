@@ -22,6 +22,7 @@ import pytest
 
 from kdac_jax import algorithms, networks, sac, sdpg, td3, tqc
 from kdac_jax.config import ALGORITHMS, make_config
+from kdac_jax.learner import Step
 
 from conftest import random_transitions
 
@@ -126,7 +127,7 @@ def first_update(algorithm, **overrides):
     if hasattr(state, "target_actor_params"):
         state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
     batch, key = make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
-    new_state, metrics = jax.jit(learner.update)(state, batch, key, jnp.int32(0), {})
+    new_state, metrics = jax.jit(learner.update)(state, batch, key, Step.at(), {})
     return config, learner, state, batch, key, new_state, metrics
 
 
@@ -155,7 +156,7 @@ def test_td3_steps_the_actor_and_targets_every_second_step_and_ddpg_every_step()
         state, update = learner.init(jax.random.PRNGKey(0)), jax.jit(learner.update)
         for step, expected in enumerate(moves):
             new, _ = update(state, make_batch(jax.random.PRNGKey(step)), jax.random.PRNGKey(9),
-                            jnp.int32(0), {})
+                            Step.at(env_steps=1000, grad_steps=step), {})
             changed = lambda a, b: any(bool(jnp.any(x != y)) for x, y in
                                        zip(jax.tree.leaves(a), jax.tree.leaves(b)))
             assert changed(new.critic_params, state.critic_params)
@@ -262,12 +263,11 @@ def test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them
     config = baseline_config(algorithm, **overrides)
     learner = algorithms.make_learner(config, OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
-    state = state.replace(target_critic_params=jax.tree.map(lambda x: 0.9 * x, state.critic_params),
-                          grad_steps=jnp.int32(1))  # TD3's delayed step
+    state = state.replace(target_critic_params=jax.tree.map(lambda x: 0.9 * x, state.critic_params))
     if hasattr(state, "target_actor_params"):
         state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
     batch, key = make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
-    new, metrics = jax.jit(learner.update)(state, batch, key, jnp.int32(0), {})
+    new, metrics = jax.jit(learner.update)(state, batch, key, Step.at(grad_steps=1), {})  # TD3's delayed step
     if algorithm in ("ddpg", "td3"):
         critic = networks.CriticEnsemble(1 if algorithm == "ddpg" else 2, 1, config.critic_hidden)
         action = networks.Actor(ACT, config.actor_hidden).apply(state.actor_params, batch.obs)
@@ -314,7 +314,7 @@ def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
         config = baseline_config(algorithm, matmul_dtype=dtype, mc_samples=4)
         learner = algorithms.make_learner(config, OBS, ACT)
         state = learner.init(jax.random.PRNGKey(0))
-        args = (state, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), jnp.int32(0),
+        args = (state, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), Step.at(),
                 member_hyperparams(config))
         dots = dot_operand_dtypes(learner.update, *args)
         assert dots and all(d == (dtype, dtype, "float32") for d in dots), (dtype, sorted(set(dots)))

@@ -14,6 +14,7 @@ import pytest
 from kdac_jax import algorithms, checkpoint, pacing, runner
 from kdac_jax.agent import member_hyperparams
 from kdac_jax.config import make_config
+from kdac_jax.learner import Step
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.replay_buffer import Transition
 from kdac_jax.trainer import initial_key
@@ -37,7 +38,7 @@ def test_update_flops_is_close_to_the_compilers_count(overrides):
     zeros = lambda *shape: jnp.zeros(shape)
     sample = Transition(obs=zeros(batch, obs_size), action=zeros(batch, action_size),
                         reward=zeros(batch), next_obs=zeros(batch, obs_size), terminated=zeros(batch))
-    lowered = jax.jit(lambda s, b, k: learner.update(s, b, k, jnp.int32(0), member_hyperparams(config))).lower(state, sample, jax.random.PRNGKey(1))
+    lowered = jax.jit(lambda s, b, k: learner.update(s, b, k, Step.at(), member_hyperparams(config))).lower(state, sample, jax.random.PRNGKey(1))
     analysis = lowered.cost_analysis()
     counted = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
     assert 0.8 < pacing.update_flops(config, obs_size, action_size) / counted < 1.25

@@ -51,3 +51,21 @@ def test_multi_seed_run_logs_mean_std_and_per_seed_and_exports_each_agent(tmp_pa
     first, _ = checkpoint.load_policy(run_dir, seed_index=0)
     second, _ = checkpoint.load_policy(run_dir, seed_index=1)
     assert not np.allclose(first(obs), second(obs))
+
+
+def test_td3_delayed_step_is_a_branch_with_seeds_vmapped_and_runs_every_policy_delay_steps():
+    """The agents share their step count, so it enters their vmap unbatched: TD3's `lax.cond` on
+    the delay stays a conditional in the compiled 2-seed chunk (a branch on each agent's own
+    counter would be a select that runs the actor step on every step), and the actor steps once
+    every policy_delay gradient steps, counted from the run's first (Adam's step counts)."""
+    config = tiny_config(algorithm="td3", num_seeds=2, num_envs=2, update_ratio=0.5,
+                         log_every=2, policy_delay=3, act_with="online", explore_noise=0.1)
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(initial_key(config)))
+    assert "conditional" in trainer.compile_chunk(carry).as_text()
+    for steps, actor_steps in zip(range(1, 6), (0, 0, 1, 1, 1)):  # chunks of one gradient step
+        carry, _ = trainer.train_chunk(carry)
+        np.testing.assert_array_equal(carry.train_state.grad_steps, [steps] * 2)
+        np.testing.assert_array_equal(carry.train_state.critic_opt_state[0].count, [steps] * 2)
+        # the delayed steps are the third, sixth, ... (grad_steps % 3 == 2, counted from 0)
+        np.testing.assert_array_equal(carry.train_state.actor_opt_state[0].count, [actor_steps] * 2)
