@@ -57,6 +57,14 @@ def timed_compile(jitted, *args):
     return compiled, time.perf_counter() - t
 
 
+def compiled_chunk(trainer, carry):
+    """(the training chunk compiled ahead of time, `chunk(carry)` of the config's chunk length,
+    seconds spent tracing and compiling)."""
+    t = time.perf_counter()
+    chunk = trainer.compile_chunk(carry)
+    return chunk, time.perf_counter() - t
+
+
 def median_seconds(fn, x, repeats) -> float:
     """Median wall time of `fn(x)` over `repeats` calls, after one call to compile and settle."""
     import statistics

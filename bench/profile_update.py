@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from common import (add_set_argument, block, set_overrides, steady_chunks, timed_compile,
+from common import (add_set_argument, block, compiled_chunk, set_overrides, steady_chunks, timed_compile,
                     write_results)
 from kdac_jax.config import make_config
 from kdac_jax.trainer import make_train
@@ -129,13 +129,14 @@ def main():
     setup, t = {}, time.perf_counter()
     trainer = make_train(config)
     setup["make_train_s"] = time.perf_counter() - t
-    init, setup["init_compile_s"] = timed_compile(trainer.init, jax.random.PRNGKey(0))
-    carry = block(init(jax.random.PRNGKey(0)))
+    t = time.perf_counter()
+    carry = block(trainer.init(jax.random.PRNGKey(0)))
+    setup["init_s"] = time.perf_counter() - t  # compiling it, and the (tiny) run
     warmup, setup["warmup_compile_s"] = timed_compile(trainer.warmup, carry)
     t = time.perf_counter()
     carry = block(warmup(carry))
     setup["warmup_run_s"] = time.perf_counter() - t
-    chunk, compile_s = timed_compile(trainer.train_chunk, carry)
+    chunk, compile_s = compiled_chunk(trainer, carry)
     carry, _, chunks, run_s = steady_chunks(chunk, carry, args.seconds)
     updates_per_chunk = config.chunk_env_steps * config.updates_per_env_step
     updates_per_s = chunks * updates_per_chunk / run_s
@@ -145,7 +146,7 @@ def main():
         for _ in range(args.profiled_chunks):
             carry, _ = block(chunk(carry))
     trace_file = next(trace_dir.rglob("perfetto_trace.json.gz"))
-    op_names = hlo_op_names(chunk.as_text())
+    op_names = hlo_op_names(chunk.program.as_text())
     summary = kernel_summary(trace_file, args.profiled_chunks * updates_per_chunk, args.top, op_names)
     row = {"label": args.label, "env": args.env, "num_envs": args.num_envs,
            "updates_per_env_step": config.updates_per_env_step, "compile_s": compile_s, **setup,

@@ -13,8 +13,8 @@ import time
 
 import jax.numpy as jnp
 
-from common import (add_set_argument, block, peak_memory_bytes, set_overrides,
-                    shim_device_put_replicated, steady_chunks, timed_compile, write_results)
+from common import (add_set_argument, block, compiled_chunk, peak_memory_bytes, set_overrides,
+                    shim_device_put_replicated, steady_chunks, write_results)
 from kdac_jax.config import make_config
 from kdac_jax.trainer import initial_key, make_train
 
@@ -31,7 +31,7 @@ def ours(args, algorithm: str) -> dict:
     trainer = make_train(config)
     carry = block(trainer.warmup(trainer.init(initial_key(config))))
     warmup_s = time.perf_counter() - t
-    chunk, compile_s = timed_compile(trainer.train_chunk, carry)
+    chunk, compile_s = compiled_chunk(trainer, carry)
     carry, metrics, chunks, run_s = steady_chunks(chunk, carry, args.seconds)
     vec_steps = chunks * config.chunk_env_steps * config.num_members  # of all agents together
     return {"algo": algorithm, "env": args.env, "num_envs": args.num_envs, "num_devices": args.num_devices,

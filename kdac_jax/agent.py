@@ -51,6 +51,23 @@ def with_hyperparams(carry: TrainingCarry, config) -> TrainingCarry:
     return carry.replace(hparams={k: jnp.asarray(v) for k, v in member_hyperparams(config).items()})
 
 
+CHUNK_LENGTH = jax.ShapeDtypeStruct((), jnp.int32)
+"""The abstract length argument of a training chunk (`Trainer.compile_chunk`)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CompiledChunk:
+    """A training chunk compiled ahead of time: `chunk(carry, num_env_steps=length) -> (carry,
+    metrics)`, one program for every length; `program` is what was compiled (MJX: the XLA
+    executable, whose `as_text()` is its HLO)."""
+
+    program: Callable
+    length: int
+
+    def __call__(self, carry, num_env_steps: int | None = None):
+        return self.program(carry, np.int32(self.length if num_env_steps is None else num_env_steps))
+
+
 def ignore_trace(name: str) -> None:
     """The default `on_trace` of `make_train`: nothing. Tests pass a counter to assert that a run
     compiles each function once (no recompilation)."""
@@ -63,7 +80,11 @@ class Trainer:
     init: Callable
     warmup: Callable
     train_chunk: Callable
+    """`train_chunk(carry, num_env_steps=config.chunk_env_steps) -> (carry, metrics)`: one program
+    for every length (the run's last, shorter chunk, the rest of a chunk a stop cut, the pieces
+    of a paced chunk)."""
     compile_chunk: Callable
+    """`compile_chunk(carry) -> CompiledChunk`: the same, compiled ahead of time."""
     evaluate: Callable
     compile_evaluate: Callable
     learner: Learner
@@ -153,19 +174,28 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
                  learn=learn, value=value)
 
 
-def chunk_metrics(learner: Learner, carry: TrainingCarry, per_step: dict) -> dict:
-    """A chunk's logged metrics from its per-env-step ones (leading axis = env step): means (the
+def add_step(learner: Learner, totals: dict, metrics: dict) -> dict:
+    """A chunk's running totals with one more env step's metrics: sums, and the newest value of
+    the learner's `last_metrics` (the chunk keeps one fixed-size total per metric, so that its
+    program does not depend on how many env steps it runs)."""
+    return {name: value if name in learner.last_metrics else totals[name] + value
+            for name, value in metrics.items()}
+
+
+def chunk_metrics(learner: Learner, carry: TrainingCarry, totals: dict, length) -> dict:
+    """A chunk's logged metrics from its totals over `length` env steps (`add_step`): means (the
     last value of the learner's `last_metrics`), the episodes that ended and their mean return,
-    finiteness flags of the learner's parts (`training/finite_<part>`), the step count."""
-    per_step = dict(per_step)
-    episodes = jnp.sum(per_step.pop("episode_count"))
-    return_sum = jnp.sum(per_step.pop("episode_return_sum"))
-    metrics = {f"training/{name}": value[-1] if name in learner.last_metrics else jnp.mean(value)
-               for name, value in per_step.items()}
+    finiteness flags of the learner's parts (`training/finite_<part>`: a non-finite metric of any
+    step makes its sum non-finite), the step count."""
+    totals = dict(totals)
+    episodes = totals.pop("episode_count")
+    return_sum = totals.pop("episode_return_sum")
+    metrics = {f"training/{name}": value if name in learner.last_metrics else value / length
+               for name, value in totals.items()}
     metrics["training/episodes"] = episodes
     metrics["training/episode_return"] = jnp.where(
         episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan)
-    for part, tree in learner.finite_parts(carry.train_state, per_step).items():
+    for part, tree in learner.finite_parts(carry.train_state, totals).items():
         metrics[f"training/finite_{part}"] = _all_finite(tree)
     metrics["env_steps"] = carry.env_steps
     return metrics

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace,
+from kdac_jax.agent import (CompiledChunk, Trainer, TrainingCarry, chunk_metrics, ignore_trace,
                             make_agent, with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.evaluation import episode_metrics
@@ -40,7 +40,7 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     act = jax.jit(counted("act", agent.act))
     learn = jax.jit(counted("train_chunk", agent.learn),
                     donate_argnums=0)
-    summarize = jax.jit(lambda carry, per_step: chunk_metrics(learner, carry, per_step))
+    summarize = jax.jit(lambda carry, totals, length: chunk_metrics(learner, carry, totals, length))
 
     def act_and_score(train_state, env_steps, hparams, obs):
         action = learner.policy(train_state.actor_params, obs)
@@ -72,16 +72,18 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
             per_step.append(metrics)
             returns, episodes = returns + float(ended.sum()), episodes + int(done.sum())
         stacked = jax.tree.map(lambda *x: np.stack(x), *jax.device_get(per_step))
-        stacked["episode_count"] = np.array([episodes], np.int32)
-        stacked["episode_return_sum"] = np.array([returns], np.float32)
-        return carry, summarize(carry, stacked)
+        totals = {name: values[-1] if name in learner.last_metrics else values.sum(axis=0)
+                  for name, values in stacked.items()}  # as `agent.add_step` adds them up
+        totals["episode_count"] = np.int32(episodes)
+        totals["episode_return_sum"] = np.float32(returns)
+        return carry, summarize(carry, totals, np.int32(length))
 
-    def train_chunk(carry: TrainingCarry):
-        return run_chunk(carry, act, learn, config.chunk_env_steps)
+    def train_chunk(carry: TrainingCarry, num_env_steps: int = config.chunk_env_steps):
+        return run_chunk(carry, act, learn, int(num_env_steps))
 
-    def compile_chunk(carry: TrainingCarry, num_env_steps: int = config.chunk_env_steps):
-        """Compiles `act` and `learn` ahead of time for this run's shapes; returns the chunk of
-        `num_env_steps` host steps."""
+    def compile_chunk(carry: TrainingCarry):
+        """Compiles `act` and `learn` ahead of time for this run's shapes; returns the chunk
+        of host steps (`agent.CompiledChunk`)."""
         rows = lambda *shape: jax.ShapeDtypeStruct((config.num_envs, *shape), jnp.float32)
         obs_size, action_size = venv.obs_size, venv.action_size
         transition = Transition(obs=rows(obs_size), action=rows(action_size), reward=rows(),
@@ -89,7 +91,8 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
         act_compiled = act.lower(carry, transition.obs).compile()
         update_key = jax.eval_shape(agent.act, carry, transition.obs)[2]
         learn_compiled = learn.lower(carry, update_key).compile()
-        return lambda c: run_chunk(c, act_compiled, learn_compiled, num_env_steps)
+        return CompiledChunk(lambda c, n: run_chunk(c, act_compiled, learn_compiled, int(n)),
+                             config.chunk_env_steps)
 
     def evaluate(carry: TrainingCarry, key):
         """`eval_episodes` deterministic episodes in parallel, scored as the MJX evaluator does."""

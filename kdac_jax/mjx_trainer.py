@@ -1,15 +1,17 @@
 """The fused MJX trainer: env stepping, replay insertion, sampling and the learner's updates under
 one `jax.jit` + `lax.scan` per chunk, with the whole run state in one named, donated carry.
 
-training_chunk -> env_step (the learner acts, store, then `updates_per_env_step` x sgd_step)
+training_chunk -> env_step (the learner acts, store, then `updates_per_env_step` x sgd_step), repeated
+as many times as the chunk's length argument says (one program for every length)
 """
 
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
-from kdac_jax.agent import (Trainer, TrainingCarry, chunk_metrics, ignore_trace, initial_key,
-                            make_agent, with_hyperparams)
+from kdac_jax.agent import (CHUNK_LENGTH, CompiledChunk, Trainer, TrainingCarry, add_step, chunk_metrics,
+                            ignore_trace, initial_key, make_agent, with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_evaluator
@@ -21,10 +23,11 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
 
     - `init(key) -> carry`: fresh networks, empty buffer, reset envs;
     - `warmup(carry) -> carry`: `config.warmup_env_steps` vectorised steps of uniform random actions;
-    - `train_chunk(carry) -> (carry, metrics)`: `config.chunk_env_steps` vectorised steps, each
-      followed by `config.updates_per_env_step` gradient steps; the carry is donated;
-      `compile_chunk(carry, num_env_steps=config.chunk_env_steps)` returns the chunk of that many
-      vectorised steps compiled ahead of time (a shorter one ends a run, `config.chunk_lengths`);
+    - `train_chunk(carry, num_env_steps=config.chunk_env_steps) -> (carry, metrics)`: that many
+      vectorised steps, each followed by `config.updates_per_env_step` gradient steps; the carry
+      is donated. The number of steps is an argument of the program, not a constant in it, so one
+      program serves every chunk length (a shorter one ends a run, `config.chunk_lengths`; a stop
+      cuts one; pacing trains pieces); `compile_chunk(carry)` returns it compiled ahead of time;
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the learner's policy, and its
       value estimate (KDAC: Q_clip) at the visited state-actions against the discounted returns;
       `compile_evaluate(carry, key)` returns it compiled ahead of time.
@@ -77,19 +80,24 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         metrics.update(episode_return_sum=stats.return_sum, episode_count=stats.count)
         return (carry, env_steps), metrics
 
-    def chunk_of(length: int):
-        def agent_chunk(carry: TrainingCarry, env_steps):
-            (carry, _), per_step = jax.lax.scan(env_step, (carry, env_steps), None, length=length)
-            return carry, chunk_metrics(learner, carry, per_step)
+    def agent_chunk(carry: TrainingCarry, env_steps, length):
+        totals = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                              jax.eval_shape(env_step, (carry, env_steps), None)[1])
 
-        def train_chunk(carry: TrainingCarry):
-            on_trace("train_chunk")
-            if not many:
-                return agent_chunk(carry, carry.env_steps)
-            # every agent is at the same step: its count enters the vmap unbatched
-            return jax.vmap(agent_chunk, in_axes=(0, None))(carry, carry.env_steps[0])
+        def step(_, state):
+            carry, env_steps, totals = state
+            (carry, env_steps), metrics = env_step((carry, env_steps), None)
+            return carry, env_steps, add_step(learner, totals, metrics)
 
-        return jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
+        carry, _, totals = jax.lax.fori_loop(0, length, step, (carry, env_steps, totals))
+        return carry, chunk_metrics(learner, carry, totals, length)
+
+    def train_chunk(carry: TrainingCarry, length):
+        on_trace("train_chunk")
+        if not many:
+            return agent_chunk(carry, carry.env_steps, length)
+        # every agent is at the same step: its count enters the vmap unbatched, as does the length
+        return jax.vmap(agent_chunk, in_axes=(0, None, None))(carry, carry.env_steps[0], length)
 
     def agent_evaluate(carry: TrainingCarry, key):
         return evaluate_policy(carry.train_state.actor_params,
@@ -118,16 +126,17 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         if mesh is None:
             return carry
         return carry.replace(hparams=jax.device_put(carry.hparams, replicated(mesh)))
-    train_chunk = chunk_of(config.chunk_env_steps)
+    chunk = jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
 
-    def compile_chunk(carry, num_env_steps: int = config.chunk_env_steps):
-        chunk = train_chunk if num_env_steps == config.chunk_env_steps else chunk_of(num_env_steps)
-        return chunk.lower(carry).compile()
+    def run_chunk(carry: TrainingCarry, num_env_steps=config.chunk_env_steps):
+        return chunk(carry, jnp.asarray(num_env_steps, jnp.int32))
 
     evaluate = jax.jit(evaluate)
     return Trainer(init=init_carry,
                    warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
-                   train_chunk=train_chunk, compile_chunk=compile_chunk,
+                   train_chunk=run_chunk,
+                   compile_chunk=lambda carry: CompiledChunk(
+                       chunk.lower(carry, CHUNK_LENGTH).compile(), config.chunk_env_steps),
                    evaluate=evaluate,
                    compile_evaluate=lambda carry, key: evaluate.lower(carry, key).compile(),
                    learner=learner, venv=venv)

@@ -102,7 +102,8 @@ class _Ready:
     lengths still to run and the kept log records of earlier segments."""
 
     carry: object
-    chunks: dict
+    chunk: object
+    """The compiled training chunk (`agent.CompiledChunk`): `chunk(carry, num_env_steps)`."""
     evaluate: object
     lengths: list[int]
     piece: int
@@ -116,7 +117,8 @@ class _Ready:
 
 def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     """Setup: builds the jitted functions, restores the newest good checkpoint (resume) or runs the
-    warmup, and compiles every chunk length and the evaluation ahead of time."""
+    warmup, and compiles the training chunk (one program for every length) and the evaluation
+    ahead of time."""
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)
@@ -152,18 +154,16 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
         piece = pacing.piece_length(config.chunk_env_steps, seconds)
         if piece < config.chunk_env_steps:
             _say(_slow_device_line(config, seconds, piece, sum(lengths)))
-        programs = sorted({n for length in lengths for n in pacing.pieces(length, piece)})
-        compiling = {n: pool.submit(trainer.compile_chunk, shapes, n) for n in programs}
+        compiling = pool.submit(trainer.compile_chunk, shapes)
         evaluate_compiled = pool.submit(trainer.compile_evaluate, shapes, eval_key(config, 0))
         warmed = None if resume else pool.submit(trainer.warmup, carry)
-        pending = [f for f in (*compiling.values(), evaluate_compiled, warmed) if f is not None]
+        pending = [f for f in (compiling, evaluate_compiled, warmed) if f is not None]
         while not all(f.done() for f in pending):  # short waits, not one C call: a signal gets in
             concurrent.futures.wait(pending, timeout=0.2)
-        chunks = {n: future.result() for n, future in compiling.items()}
         carry = carry if warmed is None else warmed.result()
     compile_s = time.time() - start  # warmup (or restore) included
     _say(f"compiled in {compile_s:.1f} s")
-    return _Ready(carry=carry, chunks=chunks, evaluate=evaluate_compiled.result(), lengths=lengths,
+    return _Ready(carry=carry, chunk=compiling.result(), evaluate=evaluate_compiled.result(), lengths=lengths,
                   piece=piece, seconds_per_step=seconds, earlier=earlier, resumed=resume,
                   compile_s=compile_s, last_metrics=trainer.learner.last_metrics)
 
@@ -294,7 +294,7 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
             sinks.next_record = env_steps + length * config.num_envs
             for n in pacing.pieces(length, ready.piece):  # a stop waits for one piece, not the chunk
                 piece_start = time.time()
-                carry, part = ready.chunks[n](carry)
+                carry, part = ready.chunk(carry, n)
                 parts.append((n, jax.device_get(part)))
                 if ready.piece < config.chunk_env_steps:  # chunks of several pieces: each is reported
                     done_steps = int(np.max(parts[-1][1]["env_steps"]))

@@ -77,7 +77,7 @@ def test_profile_script_times_traces_and_summarises(tmp_path):
         "batch_size=16", "warmup_steps=64")
     row = json.loads(out.read_text())["rows"][0]
     assert row["label"] == "cpu" and row["updates_per_s"] > 0 and row["compile_s"] > 0
-    assert {"make_train_s", "init_compile_s", "warmup_compile_s", "warmup_run_s"} <= set(row)
+    assert {"make_train_s", "init_s", "warmup_compile_s", "warmup_run_s"} <= set(row)
     assert any(lane.startswith("/host:CPU") for lane in row["lanes"])  # the trace was read
     assert list((tmp_path / "trace").rglob("perfetto_trace.json.gz"))
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from kdac_jax import checkpoint, cli, runner
+from kdac_jax.agent import CHUNK_LENGTH, CompiledChunk
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import make_train
 
@@ -31,21 +32,17 @@ def nan_injecting_make_train(from_env_steps: int, part: str):
         trainer = make_train(config)
         field = f"{part}_params"
 
-        def poisoned_chunk(carry):
+        def poisoned_chunk(carry, num_env_steps):
             bad = carry.env_steps >= from_env_steps
             params = jax.tree.map(lambda x: jnp.where(bad, jnp.nan, x),
                                   getattr(carry.train_state, field))
             carry = carry.replace(train_state=carry.train_state.replace(**{field: params}))
-            return trainer.train_chunk.__wrapped__(carry)
+            return trainer.train_chunk(carry, num_env_steps)
 
         poisoned = jax.jit(poisoned_chunk)
-
-        def compile_chunk(carry, num_env_steps=config.chunk_env_steps):  # a shorter last chunk: clean
-            if num_env_steps != config.chunk_env_steps:
-                return trainer.compile_chunk(carry, num_env_steps)
-            return poisoned.lower(carry).compile()
-
-        return dataclasses.replace(trainer, train_chunk=poisoned, compile_chunk=compile_chunk)
+        compile_chunk = lambda carry: CompiledChunk(poisoned.lower(carry, CHUNK_LENGTH).compile(),
+                                                    config.chunk_env_steps)
+        return dataclasses.replace(trainer, compile_chunk=compile_chunk)
 
     return make
 

@@ -90,11 +90,11 @@ def _run(tmp_path, name, seconds=None, stop_at_call=None, resume=False):
         def compile_chunk(*args):
             program = trainer.compile_chunk(*args)
 
-            def run(carry):
+            def run(carry, num_env_steps):
                 calls.append(1)
                 if len(calls) == stop_at_call:
                     os.kill(os.getpid(), signal.SIGTERM)
-                return program(carry)
+                return program(carry, num_env_steps)
             return run
         return dataclasses.replace(trainer, compile_chunk=compile_chunk)
 

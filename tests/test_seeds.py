@@ -62,7 +62,7 @@ def test_td3_delayed_step_is_a_branch_with_seeds_vmapped_and_runs_every_policy_d
                          log_every=2, policy_delay=3, act_with="online", explore_noise=0.1)
     trainer = make_train(config)
     carry = trainer.warmup(trainer.init(initial_key(config)))
-    assert "conditional" in trainer.compile_chunk(carry).as_text()
+    assert "conditional" in trainer.compile_chunk(carry).program.as_text()
     for steps, actor_steps in zip(range(1, 6), (0, 0, 1, 1, 1)):  # chunks of one gradient step
         carry, _ = trainer.train_chunk(carry)
         np.testing.assert_array_equal(carry.train_state.grad_steps, [steps] * 2)
