@@ -19,8 +19,6 @@ class Algorithm:
     - `make_policy(config, action_size) -> learner.Policy`: its deterministic policy alone (what
       `checkpoint.load_policy` restores in a notebook);
     - `start_warnings(config)`, `start_notes(config)`: lines a run says before it starts;
-    - `update_flops(config, obs_size, action_size)`: one gradient step's arithmetic, from which a
-      slow device's pace is estimated (`kdac_jax.pacing`);
     - `cuda_kernels(config) -> {field: kernel module}`: the CUDA kernels its settings ask for,
       checked (and built) before anything is compiled;
     - `size_fields`: its own fields that size the update's arrays beside the shared ones (batch,
@@ -29,7 +27,6 @@ class Algorithm:
 
     make_learner: Callable
     make_policy: Callable
-    update_flops: Callable
     start_warnings: Callable = _none
     start_notes: Callable = _none
     cuda_kernels: Callable = lambda config: {}
@@ -37,15 +34,13 @@ class Algorithm:
 
 
 ALGORITHMS = {
-    "kdac": Algorithm(kdac.make_learner, kdac.make_policy, kdac.update_flops, kdac.start_warnings,
-                      kdac.start_notes, kdac.cuda_kernels, ("num_quantiles", "mc_samples")),
-    "ddpg": Algorithm(td3.make_ddpg_learner, td3.make_policy, td3.ddpg_update_flops),
-    "td3": Algorithm(td3.make_td3_learner, td3.make_policy, td3.update_flops),
-    "sac": Algorithm(sac.make_learner, sac.make_policy, sac.update_flops),
-    "tqc": Algorithm(tqc.make_learner, tqc.make_policy, tqc.update_flops,
-                     size_fields=("num_critics", "num_quantiles")),
-    "sdpg": Algorithm(sdpg.make_learner, sdpg.make_policy, sdpg.update_flops,
-                      size_fields=("num_quantiles",)),
+    "kdac": Algorithm(kdac.make_learner, kdac.make_policy, kdac.start_warnings, kdac.start_notes,
+                      kdac.cuda_kernels, ("num_quantiles", "mc_samples")),
+    "ddpg": Algorithm(td3.make_ddpg_learner, td3.make_policy),
+    "td3": Algorithm(td3.make_td3_learner, td3.make_policy),
+    "sac": Algorithm(sac.make_learner, sac.make_policy),
+    "tqc": Algorithm(tqc.make_learner, tqc.make_policy, size_fields=("num_critics", "num_quantiles")),
+    "sdpg": Algorithm(sdpg.make_learner, sdpg.make_policy, size_fields=("num_quantiles",)),
 }
 """Name -> algorithm; `config.ALGORITHMS` names the same ones with their traced fields."""
 

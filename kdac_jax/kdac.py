@@ -16,7 +16,7 @@ import optax
 from kdac_jax import cuda_sort, fused_target, losses
 from kdac_jax.config import setting_label
 from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
-                              actor_critic_finite_parts, actor_critic_flops, adam_step,
+                              actor_critic_finite_parts, adam_step,
                               deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
@@ -81,15 +81,6 @@ def cuda_kernels(config) -> dict:
     kernels = {"sort_kernel": (config.sort_kernel, cuda_sort),
                "target_kernel": (fused_target.resolve(config), fused_target)}
     return {field: kernel for field, (name, kernel) in kernels.items() if name == "cuda"}
-
-
-def update_flops(config, obs_size: int, action_size: int) -> float:
-    """One KDAC step's matrix products: the target critic over the 2B(1 + n) rows of the KL target
-    (B rows without it), the quantile loss's N x N pairs of eq. 28."""
-    target_rows = (2 * config.batch_size * (1 + config.mc_samples) if config.kl_regularization
-                   else config.batch_size)
-    return actor_critic_flops(config, obs_size, action_size, 1, config.num_quantiles, target_rows,
-                              config.num_quantiles**2)
 
 
 def sample_mc_actions(key, action, num_samples, mean, std, clip):

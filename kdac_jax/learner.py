@@ -150,22 +150,3 @@ def action_saturation(action) -> jax.Array:
     """The share of action components pinned at a bound, where tanh passes almost no gradient."""
     return jnp.mean((jnp.abs(action) > SATURATED).astype(jnp.float32))
 
-
-def mlp_flops(rows: int, sizes) -> int:
-    """Multiply-adds x 2 of a dense network's forward pass over `rows` rows."""
-    return 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
-
-
-def actor_critic_flops(config, obs_size: int, action_size: int, num_critics: int,
-                       critic_outputs: int, target_rows: int, loss_pairs: int) -> float:
-    """Floating-point operations of one actor-critic gradient step, counting the matrix products
-    (the rest is a small fraction at any size that is slow): `num_critics` target critics over
-    `target_rows` rows, the actor at s and s', the online critics' forward and backward on the
-    batch with `loss_pairs` Huber terms per row, and the actor's update through the critics
-    (forward and backward of both); a backward pass costs twice its forward."""
-    batch = config.batch_size
-    critic = (obs_size + action_size, *config.critic_hidden, critic_outputs)
-    actor = (obs_size, *config.actor_hidden, action_size)
-    return (num_critics * (mlp_flops(target_rows, critic) + 3 * mlp_flops(batch, critic))
-            + mlp_flops(2 * batch, actor) + 20 * batch * loss_pairs
-            + 3 * (mlp_flops(batch, actor) + num_critics * mlp_flops(batch, critic)))

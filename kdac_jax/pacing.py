@@ -5,33 +5,47 @@ trains each record's chunk in pieces of a whole number of vectorised steps, shor
 stop is honoured within about `STOP_WITHIN_S` seconds, and merges the pieces' metrics into the
 record the whole chunk would have logged (`merge_pieces`).
 
-The piece length is fixed before compiling (one program per length, compiled once), from an
-estimate of the update's arithmetic against this device's measured rate (`CPU_FLOPS_PER_CORE`);
-the runner reports the measured rate after the first piece.
+The piece length is fixed before compiling, from an estimate of the update's arithmetic (XLA's
+own count for the run's lowered update, `update_flops`) against this device's measured rate
+(`CPU_FLOPS_PER_CORE`); the runner reports the measured rate after the first piece. A piece is the
+run's one training-chunk program called with fewer steps, so pieces compile nothing more.
 """
 
 import math
 import os
 
+import jax
 import numpy as np
 
 from kdac_jax import algorithms
+from kdac_jax.agent import initial_key, member_hyperparams
+from kdac_jax.learner import Step
+from kdac_jax.replay_buffer import Transition
 
 STOP_WITHIN_S = 30.0
 """A stop (SIGINT, SIGTERM, SIGHUP) waits at most about this long for the piece in flight."""
 
-CPU_FLOPS_PER_CORE = 5.8e9
-"""Float32 FLOP/s of the update's matrix products that one CPU core sustains inside a training
-chunk: the main command (`--env ant --num_envs 64`: batch 256, N 200, n 50, two 256-wide layers,
-7.3 GFLOP an update by `update_flops`) trained 1.57 updates/s on 2 cores, 40.7 s per vectorised
+CPU_FLOPS_PER_CORE = 5.6e9
+"""Float32 FLOP/s of the update (as `update_flops` counts it) that one CPU core sustains inside a
+training chunk: the main command (`--env ant --num_envs 64`: batch 256, N 200, n 50, two 256-wide
+layers, 7.17 GFLOP an update) trained 1.57 updates/s on 2 cores, 40.7 s per vectorised
 step of 64 updates, in the slower of two measured runs (the other: 30.5 s; docs/BENCHMARKS.md);
 update-only scans run 1.8-2.4x that rate (the chunk adds the MJX step and the buffer's gathers)."""
 
 
 def update_flops(config, obs_size: int, action_size: int) -> float:
-    """Floating-point operations of one gradient step of the run's algorithm, from its matrix
-    products (`algorithms.Algorithm.update_flops`)."""
-    return algorithms.of(config).update_flops(config, obs_size, action_size)
+    """Floating-point operations of one gradient step of the run's learner (one agent), as XLA's
+    cost analysis counts them in the lowered update: traced on abstract arrays, nothing compiled or
+    allocated, so every algorithm gets its estimate from its own code."""
+    learner = algorithms.make_learner(config, obs_size, action_size)
+    state = jax.eval_shape(learner.init, initial_key(config.member_configs()[0]))
+    rows = lambda *shape: jax.ShapeDtypeStruct((config.batch_size, *shape), np.float32)
+    batch = Transition(obs=rows(obs_size), action=rows(action_size), reward=rows(),
+                       next_obs=rows(obs_size), terminated=rows())
+    hparams = member_hyperparams(config.member_configs()[0])
+    update = lambda s, b, k: learner.update(s, b, k, Step.at(), hparams)
+    analysis = jax.jit(update).lower(state, batch, jax.random.PRNGKey(0)).cost_analysis()
+    return float((analysis[0] if isinstance(analysis, list) else analysis)["flops"])
 
 
 def seconds_per_env_step(config, obs_size: int, action_size: int, platform: str) -> float | None:

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from kdac_jax.learner import (Learner, Policy, Step, action_saturation, actor_critic_flops, adam_step,
+from kdac_jax.learner import (Learner, Policy, Step, action_saturation, adam_step,
                               polyak)
 from kdac_jax.networks import CriticEnsemble, GaussianActor, sample_squashed
 from kdac_jax.replay_buffer import Transition
@@ -66,11 +66,6 @@ def twin_soft_critic_loss(q, target):
 def temperature_loss(log_alpha, log_prob, target_entropy):
     """-mean(log alpha (log pi(a|s) + H)): alpha grows while the entropy is below H."""
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
-
-
-def update_flops(config, obs_size: int, action_size: int) -> float:
-    """One SAC step's matrix products: two critics of one output, the target at B rows."""
-    return actor_critic_flops(config, obs_size, action_size, 2, 1, config.batch_size, 1)
 
 
 def make_policy(config, action_size: int) -> Policy:

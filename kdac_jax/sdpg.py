@@ -25,7 +25,7 @@ import optax
 from kdac_jax import losses
 from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, adam_step, deterministic_act,
-                              deterministic_policy, init_actor_critic, mlp_flops, polyak, Step)
+                              deterministic_policy, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -46,20 +46,6 @@ def sample_target(next_samples, reward, discount):
     """z~_j = r + discount * G'(s', pi'(s'), eps~)_j: next_samples [B, n], reward and discount
     (gamma (1 - d)) [B] -> [B, n], in the generator's order (the loss needs no order of them)."""
     return reward[:, None] + discount[:, None] * next_samples
-
-
-def update_flops(config, obs_size: int, action_size: int) -> float:
-    """One step's matrix products: the critic (fan-in O + A + 1, one output) over B x n rows at s'
-    (target), at s forward and backward, and through the actor's update; the actor at s and s' and
-    its update; n^2 Huber terms per row."""
-    batch, n = config.batch_size, config.num_quantiles
-    rows, first = batch * n, config.critic_hidden[0]
-    # the first layer's state half once per state, its action-and-noise half once per row
-    critic = (mlp_flops(batch, (obs_size, first)) + mlp_flops(rows, (action_size + 1, first))
-              + mlp_flops(rows, (*config.critic_hidden, 1)))
-    actor = (obs_size, *config.actor_hidden, action_size)
-    return (critic + 3 * critic + mlp_flops(2 * batch, actor) + 20 * batch * n * n
-            + 3 * (mlp_flops(batch, actor) + critic))
 
 
 def make_policy(config, action_size: int):

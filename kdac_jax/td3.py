@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
-                              actor_critic_finite_parts, actor_critic_flops, adam_step,
+                              actor_critic_finite_parts, adam_step,
                               deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.replay_buffer import Transition
@@ -38,15 +38,6 @@ def smoothed_action(key, action, noise, noise_clip):
     """Target policy smoothing: clip(a + clip(eps, -c, c), -1, 1), eps ~ N(0, noise^2)."""
     eps = jnp.clip(noise * jax.random.normal(key, action.shape), -noise_clip, noise_clip)
     return jnp.clip(action + eps, -1.0, 1.0)
-
-
-def update_flops(config, obs_size: int, action_size: int, num_critics: int = 2) -> float:
-    """One step's matrix products: `num_critics` critics of one output, the target at B rows."""
-    return actor_critic_flops(config, obs_size, action_size, num_critics, 1, config.batch_size, 1)
-
-
-def ddpg_update_flops(config, obs_size: int, action_size: int) -> float:
-    return update_flops(config, obs_size, action_size, num_critics=1)
 
 
 def make_policy(config, action_size: int):

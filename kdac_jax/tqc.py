@@ -16,11 +16,11 @@ drop_share.
 
 import jax.numpy as jnp
 
-from kdac_jax.learner import Learner, actor_critic_flops
+from kdac_jax.learner import Learner
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.sac import SoftCritic, make_policy, make_soft_actor_critic
 
-__all__ = ["make_learner", "make_policy", "update_flops"]
+__all__ = ["make_learner", "make_policy"]
 
 
 def dropped_per_critic(config) -> int:
@@ -42,13 +42,6 @@ def quantile_huber_loss(q, target):
     u = target[None, :, None, :] - q[..., None]  # [C, B, N, M]
     huber = jnp.where(jnp.abs(u) > 1.0, jnp.abs(u) - 0.5, 0.5 * u ** 2)
     return jnp.mean(jnp.abs(tau[:, None] - (u < 0).astype(jnp.float32)) * huber)
-
-
-def update_flops(config, obs_size: int, action_size: int) -> float:
-    """One TQC step's matrix products: C critics of N atoms, each atom against every kept target."""
-    kept = (config.num_quantiles - dropped_per_critic(config)) * config.num_critics
-    return actor_critic_flops(config, obs_size, action_size, config.num_critics, config.num_quantiles,
-                              config.batch_size, config.num_critics * config.num_quantiles * kept)
 
 
 def make_learner(config, obs_size: int, action_size: int) -> Learner:

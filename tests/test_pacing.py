@@ -7,19 +7,29 @@ import os
 import signal
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from kdac_jax import algorithms, checkpoint, pacing, runner
-from kdac_jax.agent import member_hyperparams
-from kdac_jax.config import make_config
-from kdac_jax.learner import Step
+from kdac_jax.config import ALGORITHMS, make_config
 from kdac_jax.metrics_log import read_metrics
-from kdac_jax.replay_buffer import Transition
 from kdac_jax.trainer import initial_key
 
 from conftest import tiny_config
+
+
+def matrix_product_flops(config, obs_size: int, action_size: int) -> float:
+    """KDAC's gradient step counted by hand from its matrix products, independently of XLA: the
+    target critic over the 2B(1 + n) rows of the KL target (B without it), the online critic's
+    forward and backward (twice the forward) on the batch, the N x N Huber pairs of eq. 28, the
+    actor at s and s', and the actor's update through the critic (forward and backward of both)."""
+    dense = lambda rows, sizes: 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+    batch = config.batch_size
+    critic = (obs_size + action_size, *config.critic_hidden, config.num_quantiles)
+    actor = (obs_size, *config.actor_hidden, action_size)
+    target_rows = 2 * batch * (1 + config.mc_samples) if config.kl_regularization else batch
+    return (dense(target_rows, critic) + 3 * dense(batch, critic) + dense(2 * batch, actor)
+            + 20 * batch * config.num_quantiles**2 + 3 * (dense(batch, actor) + dense(batch, critic)))
 
 
 @pytest.mark.parametrize("overrides", [
@@ -27,21 +37,24 @@ from conftest import tiny_config
     {"batch_size": 64, "num_quantiles": 25, "mc_samples": 10, "critic_hidden": (64, 64),
      "actor_hidden": (64, 64)},
     {"kl_regularization": False},
-    {"algorithm": "ddpg"}, {"algorithm": "td3"}, {"algorithm": "sac"}, {"algorithm": "tqc"},
-    {"algorithm": "sdpg"},
-], ids=["paper", "reduced", "no_kl", "ddpg", "td3", "sac", "tqc", "sdpg"])
-def test_update_flops_is_close_to_the_compilers_count(overrides):
+], ids=["paper", "reduced", "no_kl"])
+def test_kdac_update_flops_from_xla_match_a_count_of_its_matrix_products(overrides):
     config = make_config({"env": "ant", **overrides})
-    obs_size, action_size, batch = 27, 8, config.batch_size
-    learner = algorithms.make_learner(config, obs_size, action_size)
-    state = learner.init(initial_key(config))
-    zeros = lambda *shape: jnp.zeros(shape)
-    sample = Transition(obs=zeros(batch, obs_size), action=zeros(batch, action_size),
-                        reward=zeros(batch), next_obs=zeros(batch, obs_size), terminated=zeros(batch))
-    lowered = jax.jit(lambda s, b, k: learner.update(s, b, k, Step.at(), member_hyperparams(config))).lower(state, sample, jax.random.PRNGKey(1))
-    analysis = lowered.cost_analysis()
-    counted = (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
-    assert 0.8 < pacing.update_flops(config, obs_size, action_size) / counted < 1.25
+    counted = pacing.update_flops(config, 27, 8)
+    assert 0.8 < counted / matrix_product_flops(config, 27, 8) < 1.25
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_every_algorithms_estimate_is_its_own_lowered_update(algorithm):
+    """No algorithm writes a FLOP formula: the estimate is traced from its update with the run's
+    sizes, so it grows with the batch and with each algorithm's own size fields."""
+    config = make_config({"env": "ant", "algorithm": algorithm, "batch_size": 64})
+    flops = pacing.update_flops(config, 27, 8)
+    doubled = pacing.update_flops(dataclasses.replace(config, batch_size=128), 27, 8)
+    assert flops > 1e7 and 1.8 < doubled / flops < 2.2
+    for field in algorithms.ALGORITHMS[algorithm].size_fields:
+        larger = pacing.update_flops(dataclasses.replace(config, **{field: 2 * getattr(config, field)}), 27, 8)
+        assert larger > 1.3 * flops, field
 
 
 def test_a_paper_sized_cpu_run_is_estimated_slow_and_cut_into_pieces(monkeypatch):
