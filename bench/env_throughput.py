@@ -11,12 +11,12 @@ import jax
 import jax.numpy as jnp
 
 from common import block, timed_compile, write_results
-from kdac_jax.config import KDACConfig
+from kdac_jax.config import RunConfig
 from kdac_jax.envs import make_vector_env
 
 
 def measure(env: str, num_envs: int, steps: int) -> dict:
-    venv = make_vector_env(KDACConfig(env=env, num_envs=num_envs))
+    venv = make_vector_env(RunConfig(env=env, num_envs=num_envs))
 
     def rollout(state, key):
         def step(carry, _):

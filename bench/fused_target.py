@@ -19,7 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import add_update_shape_arguments, median_seconds, write_results
-from kdac_jax import fused_target, kdac, losses
+from kdac_jax import losses
+from kdac_jax.algorithms import kdac
+from kdac_jax.kernels import fused_target
 from kdac_jax.config import make_config
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))

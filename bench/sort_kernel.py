@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import add_update_shape_arguments, median_seconds, write_results
-from kdac_jax import cuda_sort
+from kdac_jax.kernels import cuda_sort
 
 
 def test_inputs(key, rows, width) -> dict:

@@ -1,7 +1,7 @@
 """Gradient-update throughput of learner variants side by side in one process: no env and no replay
 buffer, just `lax.scan` over fixed random batches at the paper's sizes, so what differs is the update.
 
-  python bench/update_variants.py --base OLD/kdac_jax/kdac.py --out FILE
+  python bench/update_variants.py --base OLD/kdac_jax/algorithms/kdac.py --out FILE
 Variants: the current learner in float32, with `target_dtype=bfloat16`, with
 `quantile_head=monotone` (no sorts), with `matmul_dtype=bfloat16` (every network product in
 bfloat16, float32 accumulation), on a CUDA GPU with `sort_kernel=cuda` and with
@@ -23,7 +23,8 @@ import jax.numpy as jnp
 
 from common import add_set_argument, set_overrides, timed_compile, write_results
 from profile_update import kernel_summary
-from kdac_jax import fused_target, kdac
+from kdac_jax.algorithms import kdac
+from kdac_jax.kernels import fused_target
 from kdac_jax.config import make_config
 from kdac_jax.replay_buffer import Transition
 

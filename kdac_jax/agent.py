@@ -36,7 +36,7 @@ class TrainingCarry:
 def member_hyperparams(config) -> dict:
     """Each agent's values of the learner's traced fields (`config.sweepable`; agent m of
     `config.member_configs()`), the settings the agents of one program may differ in
-    (`KDACConfig.sweep`), and the run's `total_steps` (eq. 23's T), float32 on the host: the single
+    (`RunConfig.sweep`), and the run's `total_steps` (eq. 23's T), float32 on the host: the single
     run and a sweep's agent compute from the same float32 values. They travel in the carry
     (`TrainingCarry.hparams`), so a program does not depend on them. Scalars for one agent, [M]
     arrays along the agent axis for M agents."""

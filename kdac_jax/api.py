@@ -15,12 +15,12 @@ import pathlib
 from kdac_jax import config as config_lib
 
 
-def make_config(overrides: dict | None = None, config_file=None) -> config_lib.KDACConfig:
+def make_config(overrides: dict | None = None, config_file=None) -> config_lib.RunConfig:
     """A validated config: the paper's defaults < the env's preset < `config_file` < `overrides`."""
     return config_lib.make_config(overrides, config_file)
 
 
-def start_run(config: config_lib.KDACConfig):
+def start_run(config: config_lib.RunConfig):
     """Checks what a new run needs before any compile (the env exists, the devices do) and makes
     its run directory; returns it. Shared by `train` and `python train.py`."""
     from kdac_jax import envs  # heavy (jax, brax): imported on first use
@@ -31,7 +31,7 @@ def start_run(config: config_lib.KDACConfig):
     return run_dir_lib.new_run_dir(config)
 
 
-def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
+def resume_run(run_dir, overrides: dict) -> config_lib.RunConfig:
     """The config a resume of `run_dir` with `overrides` trains, checked before any compile."""
     from kdac_jax import run_dir as run_dir_lib
 
@@ -40,7 +40,7 @@ def resume_run(run_dir, overrides: dict) -> config_lib.KDACConfig:
     return config
 
 
-def check_this_process(config: config_lib.KDACConfig) -> None:
+def check_this_process(config: config_lib.RunConfig) -> None:
     """What only the running process can tell, before any compile: the devices exist, the replay
     buffers fit in their memory, and the CUDA kernels the learner's settings ask for
     (`algorithms.Algorithm.cuda_kernels`; KDAC: sort_kernel, target_kernel) can run and are built."""
@@ -117,7 +117,7 @@ def cgroup_available_memory(proc_cgroup="/proc/self/cgroup", mount="/sys/fs/cgro
     return min(left) if left else None
 
 
-def check_buffer_fits(config: config_lib.KDACConfig, num_devices: int) -> None:
+def check_buffer_fits(config: config_lib.RunConfig, num_devices: int) -> None:
     """Refuses a replay buffer that cannot be allocated: every agent's buffer of `buffer_size`
     transitions (split over `num_devices`) must fit in a device's free memory, and, where
     checkpoints hold it, in the host's memory too (a checkpoint copies it there)."""
@@ -151,7 +151,7 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     """Trains (or resumes) a run as `python train.py` does and returns its summary.
 
     Args:
-      config: a `KDACConfig`, or a dict of config fields over the defaults and the env's preset
+      config: a `RunConfig`, or a dict of config fields over the defaults and the env's preset
         (with `resume`, a dict of the overrides a `--resume` accepts); None for the defaults.
       run_dir: the run's directory; None names one under `config.output_dir` as the CLI does.
       resume: continue the run in `run_dir` (a finished run returns its summary unchanged unless
@@ -168,16 +168,16 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     if resume:
         if run_dir is None:
             raise config_lib.ConfigError("resume=True needs the run_dir to resume")
-        if isinstance(config, config_lib.KDACConfig):
-            raise config_lib.ConfigError("resume=True takes a dict of overrides, not a KDACConfig")
+        if isinstance(config, config_lib.RunConfig):
+            raise config_lib.ConfigError("resume=True takes a dict of overrides, not a RunConfig")
         config = resume_run(run_dir, dict(config or {}))
         if runner.finished_at(run_dir, config) is not None:
             summary = pathlib.Path(run_dir) / "summary.json"
             if summary.is_file():
                 return json.loads(summary.read_text())
         return runner.train(config, run_dir, resume=True, progress=progress, on_record=progress_fn)
-    if isinstance(config, config_lib.KDACConfig):
-        config = config.validate()  # a KDACConfig(...) built by hand has not been checked yet
+    if isinstance(config, config_lib.RunConfig):
+        config = config.validate()  # a RunConfig(...) built by hand has not been checked yet
     else:
         config = config_lib.make_config(dict(config or {}))
     if run_dir is not None:
@@ -189,9 +189,9 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
 
 def _check_train_arguments(config, run_dir, progress_fn) -> None:
     """`train`'s arguments, checked before anything is imported, compiled or written."""
-    if not (config is None or isinstance(config, (dict, config_lib.KDACConfig))):
+    if not (config is None or isinstance(config, (dict, config_lib.RunConfig))):
         raise config_lib.ConfigError(f"config={config!r} is invalid: must be a dict of config "
-                                     "fields, a KDACConfig or None")
+                                     "fields, a RunConfig or None")
     if run_dir is not None:
         if not isinstance(run_dir, (str, os.PathLike)):
             raise config_lib.ConfigError(f"run_dir={run_dir!r} is invalid: must be a path (str or "

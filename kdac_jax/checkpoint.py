@@ -147,7 +147,7 @@ def latest_step(run_dir) -> int | None:
         return manager.latest_step()
 
 
-def load_config(run_dir, step: int | None = None) -> config_lib.KDACConfig:
+def load_config(run_dir, step: int | None = None) -> config_lib.RunConfig:
     """The config saved with a checkpoint (the latest unless `step` is given)."""
     step = require_step(run_dir, step)
     try:
@@ -158,7 +158,7 @@ def load_config(run_dir, step: int | None = None) -> config_lib.KDACConfig:
     return config_lib.from_dict(saved["config"])
 
 
-def check_compatible(saved: config_lib.KDACConfig, requested: config_lib.KDACConfig) -> None:
+def check_compatible(saved: config_lib.RunConfig, requested: config_lib.RunConfig) -> None:
     changed = [f"{f} ({getattr(saved, f)!r} -> {getattr(requested, f)!r})" for f in STATE_FIELDS
                if getattr(saved, f) != getattr(requested, f)]
     if changed:

@@ -12,7 +12,7 @@ EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
 
 
-# --help groups: (title, first field of the group); fields follow KDACConfig's order
+# --help groups: (title, first field of the group); fields follow RunConfig's order
 HELP_GROUPS = (("algorithm and environment", "algorithm"), ("devices and seeds", "num_devices"),
                ("networks", "actor_hidden"), ("optimisation and replay", "actor_lr"),
                ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
@@ -36,8 +36,8 @@ def _presets_asked(argv) -> tuple[str, str]:
     """The --env and --algorithm of a command line (the defaults where not given), read before the
     full parse so that --help can show their presets' values."""
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    early.add_argument("--env", default=config_lib.KDACConfig().env)
-    early.add_argument("--algorithm", default=config_lib.KDACConfig().algorithm)
+    early.add_argument("--env", default=config_lib.RunConfig().env)
+    early.add_argument("--algorithm", default=config_lib.RunConfig().algorithm)
     asked = early.parse_known_args(argv)[0]
     return asked.env, asked.algorithm
 
@@ -74,7 +74,7 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
     parser.add_argument("--no_progress", action="store_true",
                         help="one plain line per chunk instead of a progress bar")
     docs = config_lib.field_docs()
-    defaults = config_lib.KDACConfig()
+    defaults = config_lib.RunConfig()
     in_presets = config_lib.preset_fields()
     env, algorithm = env or defaults.env, algorithm or defaults.algorithm
     preset = _preset(config_lib.preset_path(env))

@@ -33,7 +33,7 @@ QUANTILE_HEADS = ("free", "monotone")
 SORT_KERNELS = ("xla", "cuda")
 """How the free head's quantiles are sorted (`learner.quantile_sort`)."""
 CUDA_SORT_MAX_ROW = 512
-"""Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/csrc/row_sort.cu`)."""
+"""Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/kernels/csrc/row_sort.cu`)."""
 TARGET_KERNELS = ("auto", "xla", "cuda")
 """How the per-state part of the KL target is computed (`fused_target.resolve`)."""
 FUSED_TARGET_MAX_ROW = 512
@@ -69,8 +69,11 @@ def _state(default):
 
 
 @dataclasses.dataclass(frozen=True)
-class KDACConfig:
-    """Every knob of a KDAC run. Defaults are the paper's (Tables II and III, ant preset)."""
+class RunConfig:
+    """Every knob of a run, whichever algorithm it trains (`algorithm`): the environment, the
+    networks, the replay and optimiser settings they share, each algorithm's own settings, and the
+    logging, checkpoints and output. Defaults are KDAC's paper's (Tables II and III, ant preset);
+    a baseline's preset (configs/algorithms/<name>.yaml) changes what differs for it."""
 
     algorithm: str = _state("kdac")
     """The learner: kdac (the paper's), or a baseline of its Section IV (`kdac_jax.algorithms`);
@@ -158,13 +161,13 @@ class KDACConfig:
     """Clip Monte-Carlo actions to the action bounds [-1, 1]."""
     sort_kernel: str = "xla"
     """How the free head's quantiles are sorted (eqs. 21-29): xla (jnp.sort, any backend) or cuda, a
-    CUDA kernel of this package that sorts one row per warp (`kdac_jax.cuda_sort`; CUDA GPUs only,
+    CUDA kernel of this package that sorts one row per warp (`kdac_jax.kernels.cuda_sort`; CUDA GPUs only,
     built with nvcc on first use). The order and values of jnp.sort (bench/sort_kernel.py checks
     them on the GPU); a resume may switch it."""
     target_kernel: str = "auto"
     """How the per-state part of the KL target (eqs. 25, 27: each state's 1 + n rows sorted, the
     Boltzmann softmax over the n sampled rows per sorted index) is computed: xla (any backend), cuda,
-    one fused kernel of this package (`kdac_jax.fused_target`; one CUDA GPU, built with nvcc on first
+    one fused kernel of this package (`kdac_jax.kernels.fused_target`; one CUDA GPU, built with nvcc on first
     use; needs kl_regularization), or auto: cuda where it can run (one CUDA GPU, nvcc or a cached
     build, the kernel's sizes), else xla. Same values as xla up to the order of the softmax's sums
     (bench/fused_target.py checks them on the GPU; docs/BENCHMARKS.md has the speed); a resume may
@@ -311,11 +314,11 @@ class KDACConfig:
         """Agents of the program: one per sweep setting and seed (the leading axis of its carry)."""
         return len(self.sweep_settings()) * self.num_seeds
 
-    def setting_config(self, setting: dict[str, float]) -> "KDACConfig":
+    def setting_config(self, setting: dict[str, float]) -> "RunConfig":
         """The config of one sweep setting alone: what its agents train (with num_seeds seeds)."""
         return dataclasses.replace(self, sweep="", **setting)
 
-    def member_configs(self) -> list["KDACConfig"]:
+    def member_configs(self) -> list["RunConfig"]:
         """One config per agent of the program, setting-major: agent m is seed m % num_seeds of
         setting m // num_seeds, and trains as the single run of `member_configs()[m]` would."""
         return [dataclasses.replace(self.setting_config(setting), num_seeds=1, seed=self.seed + i)
@@ -342,7 +345,7 @@ class KDACConfig:
         whole, tail = divmod(left - rest, self.chunk_env_steps)
         return [rest] * bool(rest) + [self.chunk_env_steps] * whole + [tail] * bool(tail)
 
-    def validate(self) -> "KDACConfig":
+    def validate(self) -> "RunConfig":
         """Raises ConfigError naming the first bad field and its allowed range; returns self."""
         _check_types(self)
 
@@ -490,8 +493,8 @@ def setting_label(setting: dict[str, float]) -> str:
     return "_".join(f"{name}={shown(value)}" for name, value in setting.items()) or "default"
 
 
-def _check_types(config: KDACConfig) -> None:
-    hints = typing.get_type_hints(KDACConfig)
+def _check_types(config: RunConfig) -> None:
+    hints = typing.get_type_hints(RunConfig)
     for field in dataclasses.fields(config):
         value, hint = getattr(config, field.name), hints[field.name]
         if hint is float:
@@ -513,16 +516,16 @@ def _type_name(hint) -> str:
 
 def state_fields() -> tuple[str, ...]:
     """The fields a resume must keep (declared with `_state`): env, shapes, seeds, buffer..."""
-    return tuple(f.name for f in dataclasses.fields(KDACConfig) if f.metadata.get("state"))
+    return tuple(f.name for f in dataclasses.fields(RunConfig) if f.metadata.get("state"))
 
 
 def field_names() -> list[str]:
-    return [f.name for f in dataclasses.fields(KDACConfig)]
+    return [f.name for f in dataclasses.fields(RunConfig)]
 
 
 def field_docs() -> dict[str, str]:
     """Field name -> the docstring under it in this file (used for `--help`)."""
-    tree = ast.parse(inspect.getsource(KDACConfig))
+    tree = ast.parse(inspect.getsource(RunConfig))
     body = tree.body[0].body
     docs = {}
     for node, nxt in zip(body, body[1:]):
@@ -537,7 +540,7 @@ def parse_value(name: str, text: str):
     a text field takes the text as given (`exp #3`, `null`, `2024` are names, not YAML)."""
     if name not in field_names():
         raise ConfigError(f"unknown config field {name!r}; known fields: {', '.join(field_names())}")
-    if typing.get_type_hints(KDACConfig)[name] is str:
+    if typing.get_type_hints(RunConfig)[name] is str:
         return text
     try:
         value = _yaml_load(text)
@@ -549,7 +552,7 @@ def parse_value(name: str, text: str):
 def _coerce(name: str, value):
     """`value` as field `name`'s type where that is exact, as the CLI and YAML give it: a numpy
     scalar as its Python value, an integral float for an int (1e6), a list for a tuple of ints."""
-    hint = typing.get_type_hints(KDACConfig)[name]
+    hint = typing.get_type_hints(RunConfig)[name]
     if type(value).__module__ == "numpy" and getattr(value, "shape", None) == ():
         value = value.item()
     if isinstance(value, (list, tuple)):
@@ -609,7 +612,7 @@ def load_yaml(path, allow_empty: bool = True) -> dict:
     return {k: _coerce(k, v) for k, v in raw.items()}
 
 
-def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
+def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
     """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < algorithm preset
     (configs/algorithms/<algorithm>.yaml, where one exists) < file < overrides.
 
@@ -627,24 +630,24 @@ def make_config(overrides: dict | None = None, config_file=None) -> KDACConfig:
             raise ConfigError(f"{name}={given[name]!r} is invalid: must be a name (a non-empty str)")
     overrides = {k: _coerce(k, v) for k, v in overrides.items()}
     from_file = {k: _coerce(k, v) for k, v in from_file.items()}
-    env = overrides.get("env", from_file.get("env", KDACConfig.env))
+    env = overrides.get("env", from_file.get("env", RunConfig.env))
     if env in PRESET_ENVS and not preset_path(env).is_file():
         raise ConfigError(f"env={env!r}: its preset {str(preset_path(env))!r} is missing "
                           "(a broken install?); reinstall kdac-jax")
     from_preset = load_yaml(preset_path(env)) if preset_path(env).is_file() else {}
-    algorithm = overrides.get("algorithm", from_file.get("algorithm", KDACConfig.algorithm))
+    algorithm = overrides.get("algorithm", from_file.get("algorithm", RunConfig.algorithm))
     algorithm_preset = CONFIG_DIR / "algorithms" / f"{algorithm}.yaml"
     from_algorithm = load_yaml(algorithm_preset) if algorithm_preset.is_file() else {}
     values = {**from_preset, **from_algorithm, **from_file, **overrides}
-    return KDACConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
+    return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
 
 
-def to_dict(config: KDACConfig) -> dict:
+def to_dict(config: RunConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
 
 
-def from_dict(values: dict) -> KDACConfig:
+def from_dict(values: dict) -> RunConfig:
     unknown = sorted(set(values) - set(field_names()))
     if unknown:
         raise ConfigError(f"unknown config fields {unknown}")
-    return KDACConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
+    return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()

@@ -36,7 +36,7 @@ def sort_quantiles(values):
     Unstable: tied quantiles hold equal values, so their order cannot change the result, and a stable
     sort would carry an extra index operand through every compare. Each function below takes the sort
     it uses as `sort`: this one by default, `presorted` for the monotone quantile head, or
-    `kdac_jax.cuda_sort.cuda_sort` (`sort_kernel: cuda`).
+    `kdac_jax.kernels.cuda_sort.cuda_sort` (`sort_kernel: cuda`).
     """
     return jnp.sort(values, axis=-1, stable=False)
 
@@ -66,7 +66,7 @@ def sorted_anchor_and_boltzmann(q, eta, sort=sort_quantiles):
       sort: the ascending sort along the last axis (`sort_quantiles`, `presorted`).
     Returns:
       ([R, N] sorted quantiles at the anchor, [R, N] B_eta theta_i(state)), indexed by sorted index.
-      `kdac_jax.fused_target.sorted_anchor_and_boltzmann` is this in one CUDA kernel.
+      `kdac_jax.kernels.fused_target.sorted_anchor_and_boltzmann` is this in one CUDA kernel.
     """
     chex.assert_rank(q, 3)
     ranked = sort(q)

@@ -215,7 +215,7 @@ def _drop_stale_settings(run_dir: pathlib.Path, config) -> None:
             shutil.rmtree(folder)
 
 
-def resume_config(run_dir, overrides: dict) -> config_lib.KDACConfig:
+def resume_config(run_dir, overrides: dict) -> config_lib.RunConfig:
     """The saved run's config with `overrides`; refuses changes to what the saved state means."""
     run_dir = pathlib.Path(run_dir)
     part_of_sweep(run_dir)

@@ -51,7 +51,7 @@ def pytest_unconfigure(config):
         shutil.rmtree(made, ignore_errors=True)
 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
 
-from kdac_jax.config import KDACConfig  # noqa: E402
+from kdac_jax.config import RunConfig  # noqa: E402
 
 TINY = dict(env="point_mass", num_envs=4, total_steps=4000, episode_length=50,
             actor_hidden=(32, 32), critic_hidden=(32, 32), num_quantiles=8, mc_samples=4,
@@ -66,9 +66,9 @@ class TraceCounter(collections.Counter):
         self[name] += 1
 
 
-def tiny_config(**overrides) -> KDACConfig:
+def tiny_config(**overrides) -> RunConfig:
     """Tiny sizes that compile and run in seconds on a CPU."""
-    return KDACConfig(**{**TINY, **overrides}).validate()
+    return RunConfig(**{**TINY, **overrides}).validate()
 
 
 def random_transitions(key, batch: int, obs_size: int, action_size: int):

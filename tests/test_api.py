@@ -10,7 +10,7 @@ import pytest
 
 import kdac_jax
 from kdac_jax import checkpoint
-from kdac_jax.config import ConfigError, KDACConfig
+from kdac_jax.config import ConfigError, RunConfig
 from kdac_jax.metrics_log import read_metrics
 
 from conftest import TINY
@@ -59,8 +59,8 @@ def test_api_refuses_bad_input_before_writing(tmp_path):
 @pytest.mark.parametrize("fields, message", [({"eta": -1.0}, "eta=-1.0 is invalid"),
                                              ({"mc_samples": 0}, "mc_samples=0 is invalid")])
 def test_a_hand_built_config_is_validated_at_entry(tmp_path, fields, message):
-    """KDACConfig(...) skips validation; train() does it before anything is compiled or written."""
-    config = KDACConfig(**{**SMALL, **fields})
+    """RunConfig(...) skips validation; train() does it before anything is compiled or written."""
+    config = RunConfig(**{**SMALL, **fields})
     with pytest.raises(ConfigError, match=message):
         kdac_jax.train(config, run_dir=tmp_path / "bad")
     assert not (tmp_path / "bad").exists()
@@ -85,7 +85,7 @@ def test_a_replay_buffer_too_large_for_the_device_or_the_host_is_refused(monkeyp
 
     from kdac_jax import api, replay_buffer
 
-    config = KDACConfig(**{**TINY, "num_seeds": 3, "buffer_size": 10_000}).validate()
+    config = RunConfig(**{**TINY, "num_seeds": 3, "buffer_size": 10_000}).validate()
     one = replay_buffer.buffer_bytes(10_000, 2, 2)  # point_mass: 2 observation, 2 action floats
     monkeypatch.setattr(jax, "local_devices", lambda: [_Device(limit=4 * one)])  # 3 of 4 free
     monkeypatch.setattr(api, "host_available_memory", lambda: 100 * one)

@@ -5,31 +5,46 @@ import ast
 import pathlib
 
 PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
-ORDER = ["config", "cuda_ffi", "cuda_sort", "fused_target", "losses", "networks", "replay_buffer", "host_envs", "envs", "learner", "kdac", "td3", "sac", "tqc", "sdpg", "algorithms",
+ORDER = ["config", "kernels", "kernels.cuda_ffi", "kernels.cuda_sort", "kernels.fused_target", "losses",
+         "networks", "replay_buffer", "host_envs", "envs", "learner", "algorithms.kdac",
+         "algorithms.td3", "algorithms.sac", "algorithms.tqc", "algorithms.sdpg", "algorithms",
          "evaluation", "sharding", "agent", "host_trainer", "mjx_trainer", "trainer", "checkpoint",
          "metrics_log", "run_dir", "records", "pacing", "runner", "api", "evaluate", "cli", "plots", "__init__"]
+"""Modules by their dotted name inside kdac_jax; a subpackage's own name is its __init__."""
+
+
+def module_path(module: str) -> pathlib.Path:
+    path = PACKAGE.joinpath(*module.split("."))
+    return path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+
+
+def module_name(path: pathlib.Path) -> str:
+    parts = path.relative_to(PACKAGE).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" and len(parts) > 1 else parts)
 
 
 def imported_modules(path: pathlib.Path) -> set[str]:
+    """The kdac_jax modules a file imports: `from kdac_jax.a import b` is the module a.b where there
+    is one, else a (the name b is defined in a)."""
     names = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.module:
-            if node.module == "kdac_jax":
-                names.update(alias.name for alias in node.names)
-            elif node.module.startswith("kdac_jax."):
-                names.add(node.module.split(".")[1])
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "kdac_jax":
+            base = node.module.split(".")[1:]
+            for alias in node.names:
+                candidate = ".".join([*base, alias.name])
+                names.add(candidate if candidate in ORDER else ".".join(base))
         elif isinstance(node, ast.Import):
-            names.update(a.name.split(".")[1] for a in node.names if a.name.startswith("kdac_jax."))
+            names.update(".".join(a.name.split(".")[1:]) for a in node.names if a.name.startswith("kdac_jax."))
     return names & set(ORDER)
 
 
 def test_every_module_is_in_the_order():
-    assert sorted(p.stem for p in PACKAGE.glob("*.py")) == sorted(ORDER)
+    assert sorted(module_name(p) for p in PACKAGE.rglob("*.py")) == sorted(ORDER)
 
 
 def test_imports_only_run_downwards():
     upward = [(module, other) for module in ORDER
-              for other in imported_modules(PACKAGE / f"{module}.py")
+              for other in imported_modules(module_path(module))
               if ORDER.index(other) >= ORDER.index(module)]
     assert upward == []
 
@@ -59,7 +74,7 @@ def identifiers(path: pathlib.Path) -> set[str]:
 def test_no_kdac_name_outside_the_kdac_learner():
     """Everything between the config and the learners uses the `Learner` interface alone, so a
     baseline trains, resumes, evaluates and plots through the same code (docs/DESIGN.md)."""
-    found = {module: sorted(identifiers(PACKAGE / f"{module}.py") & KDAC_NAMES)
+    found = {module: sorted(identifiers(module_path(module)) & KDAC_NAMES)
              for module in ALGORITHM_FREE}
     assert {m: names for m, names in found.items() if names} == {}
 

@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import algorithms, networks, sac, sdpg, td3, tqc
+from kdac_jax import algorithms, networks
+from kdac_jax.algorithms import sac, sdpg, td3, tqc
 from kdac_jax.config import ALGORITHMS, make_config
 from kdac_jax.learner import Step
 

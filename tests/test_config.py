@@ -2,7 +2,7 @@
 
 import pytest
 
-from kdac_jax.config import ConfigError, KDACConfig, load_yaml, make_config, parse_value
+from kdac_jax.config import ConfigError, RunConfig, load_yaml, make_config, parse_value
 
 from conftest import tiny_config
 
@@ -100,7 +100,7 @@ def test_unknown_fields_and_yaml_keys_are_errors(tmp_path):
 
 def test_config_is_frozen():
     with pytest.raises(Exception):
-        KDACConfig().eta = 3.0
+        RunConfig().eta = 3.0
 
 
 def test_unclipped_from_is_where_eq_23_reaches_zero():

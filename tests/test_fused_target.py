@@ -11,7 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdac_jax import cuda_ffi, fused_target, kdac, losses
+from kdac_jax import losses
+from kdac_jax.algorithms import kdac
+from kdac_jax.kernels import cuda_ffi, fused_target
 from kdac_jax.config import ConfigError, make_config
 
 from conftest import np_boltzmann

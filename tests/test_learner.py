@@ -9,7 +9,7 @@ import optax
 import pytest
 
 from kdac_jax import losses
-from kdac_jax.kdac import make_kdac as make_learner, sample_mc_actions
+from kdac_jax.algorithms.kdac import make_kdac as make_learner, sample_mc_actions
 
 from conftest import np_target, random_transitions, tiny_config
 

@@ -35,7 +35,7 @@ def test_a_missing_preset_of_a_preset_env_is_an_error(tmp_path, monkeypatch):
     with pytest.raises(config_lib.ConfigError, match="env='halfcheetah': its preset .* is missing"):
         config_lib.make_config({"env": "halfcheetah"})
     # an env with no preset of its own runs with the defaults
-    assert config_lib.make_config({"env": "hopper"}).eta == config_lib.KDACConfig.eta
+    assert config_lib.make_config({"env": "hopper"}).eta == config_lib.RunConfig.eta
 
 
 def test_extras_name_what_the_readme_tells_users_to_install():

@@ -1,4 +1,4 @@
-"""Building and registering this package's CUDA kernels (`kdac_jax/csrc/*.cu`) for the XLA FFI.
+"""Building and registering this package's CUDA kernels (`kdac_jax/kernels/csrc/*.cu`) for the XLA FFI.
 
 Each kernel is a `.cu` file compiled with nvcc on first use into a shared library (seconds; cached,
 keyed by the source, the jax version and the target architectures, so a change of any of them is a

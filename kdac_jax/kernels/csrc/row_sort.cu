@@ -1,6 +1,6 @@
 // Row sort for the quantile critic's outputs: ascending along the last axis of a float32 array, one
 // warp per row, with the permutation (the argsort) beside the sorted values. Called from JAX through
-// the XLA FFI (kdac_jax/cuda_sort.py builds and registers it).
+// the XLA FFI (kdac_jax/kernels/cuda_sort.py builds and registers it).
 //
 // Why a kernel of our own: for rows of a few hundred values XLA:GPU emits a generic bitonic sort with
 // one row per block. Here each row is one warp's register tile (32 lanes x ITEMS keys), sorted by

@@ -1,6 +1,6 @@
 // The per-state part of KDAC's KL-regularised target (eqs. 25 and 27) in one kernel: for each state,
 // sort each of its 1 + n rows of N target-critic quantiles, then reduce the Boltzmann softmax over
-// rows 1..n per sorted quantile index. Called from JAX through the XLA FFI (kdac_jax/fused_target.py
+// rows 1..n per sorted quantile index. Called from JAX through the XLA FFI (kdac_jax/kernels/fused_target.py
 // builds and registers it).
 //
 // Input q [..., 1 + n, N] float32 (a state's rows: column 0 at the anchor action, 1..n at the

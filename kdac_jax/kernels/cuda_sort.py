@@ -4,7 +4,7 @@ XLA:GPU sorts rows of a few hundred values with a generic bitonic kernel, one ro
 update sorts 2B(1 + n) such rows for the target (eq. 25) and B for the loss (eq. 21), and those sorts
 were the largest kernels of an update's GPU profile. `csrc/row_sort.cu` sorts one row per warp with
 CUB's warp merge sort and returns the permutation beside the values. It is built with nvcc on first use
-and registered with XLA (`kdac_jax.cuda_ffi`).
+and registered with XLA (`kdac_jax.kernels.cuda_ffi`).
 
 The sort is differentiable through its permutation (`make_sort`), as `jnp.sort` is, so the loss's
 sort of the online critic's outputs can use it too. It orders values as `jnp.sort` does (-0.0 ties
@@ -16,8 +16,8 @@ with the same contract in plain XLA.
 import jax
 import jax.numpy as jnp
 
-from kdac_jax import cuda_ffi
 from kdac_jax.config import CUDA_SORT_MAX_ROW
+from kdac_jax.kernels import cuda_ffi
 
 SOURCE = cuda_ffi.CSRC / "row_sort.cu"
 TARGET_NAME = "kdac_row_sort"

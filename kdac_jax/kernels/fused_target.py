@@ -6,7 +6,7 @@ index. In plain XLA that is a sort kernel writing the whole sorted [2B, 1 + n, N
 and reduction kernels reading it again. `csrc/fused_target.cu` does it in one kernel: each warp sorts
 rows in registers into a shared-memory tile, each thread reduces one column of it, and only the two
 [2B, N] results are written. Values only: the target is under stop_gradient, so no gradient is defined.
-Built with nvcc on first use and registered with XLA (`kdac_jax.cuda_ffi`).
+Built with nvcc on first use and registered with XLA (`kdac_jax.kernels.cuda_ffi`).
 
 It equals `losses.sorted_anchor_and_boltzmann` (the default `target_kernel: xla`): sorted values equal
 jnp.sort's (a zero comes out as +0.0, a NaN as the canonical NaN), the softmax differs only in the
@@ -16,8 +16,8 @@ order of its sums (bench/fused_target.py checks both on the GPU).
 import jax
 import jax.numpy as jnp
 
-from kdac_jax import cuda_ffi
 from kdac_jax.config import FUSED_TARGET_MAX_ROW, FUSED_TARGET_MAX_TILE_BYTES, ConfigError
+from kdac_jax.kernels import cuda_ffi
 
 SOURCE = cuda_ffi.CSRC / "fused_target.cu"
 TARGET_NAME = "kdac_fused_target"

@@ -1,6 +1,6 @@
 """TQC, the paper's multi-critic distributional baseline (Kuznetsov et al. 2020, "Controlling
 Overestimation Bias with Truncated Mixture of Continuous Distributional Quantile Critics"): SAC's
-actor and temperature (`kdac_jax.sac`) with `num_critics` quantile critics of N = num_quantiles
+actor and temperature (`kdac_jax.algorithms.sac`) with `num_critics` quantile critics of N = num_quantiles
 atoms each.
 
 - target: the C x N atoms of Z'_i(s', a'), a' ~ pi(.|s'), pooled and sorted; the top d x C dropped
@@ -16,9 +16,9 @@ drop_share.
 
 import jax.numpy as jnp
 
+from kdac_jax.algorithms.sac import SoftCritic, make_policy, make_soft_actor_critic
 from kdac_jax.learner import Learner
 from kdac_jax.networks import CriticEnsemble
-from kdac_jax.sac import SoftCritic, make_policy, make_soft_actor_critic
 
 __all__ = ["make_learner", "make_policy"]
 

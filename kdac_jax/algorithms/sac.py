@@ -1,6 +1,6 @@
 """SAC, the paper's stochastic-actor baseline (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms
 and Applications", the second version: twin critics, no value network, a learned temperature), and
-the soft actor-critic update that TQC (`kdac_jax.tqc`) shares.
+the soft actor-critic update that TQC (`kdac_jax.algorithms.tqc`) shares.
 
 - critic: y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s'), loss
   sum_i 1/2 mean (Q_i(s, a) - y)^2;

@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from kdac_jax import cuda_sort, fused_target, losses
+from kdac_jax import losses
 from kdac_jax.config import setting_label
+from kdac_jax.kernels import cuda_sort, fused_target
 from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
                               actor_critic_finite_parts, adam_step,
                               deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)

@@ -4,7 +4,7 @@ checkpoints and start checks pick a learner, and ask what is particular to it.""
 import dataclasses
 from typing import Callable
 
-from kdac_jax import kdac, sac, sdpg, td3, tqc
+from kdac_jax.algorithms import kdac, sac, sdpg, td3, tqc
 
 
 def _none(config) -> list:
