@@ -155,7 +155,7 @@ def load_config(run_dir, step: int | None = None) -> config_lib.RunConfig:
             saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
     except Exception as err:  # orbax raises many types for unreadable files
         raise CheckpointError(f"checkpoint {step} in {run_dir} is unreadable: {_reason(err)}") from None
-    return config_lib.from_dict(saved["config"])
+    return config_lib.from_saved(saved["config"])
 
 
 def check_compatible(saved: config_lib.RunConfig, requested: config_lib.RunConfig) -> None:

@@ -15,8 +15,8 @@ EXIT_INTERRUPTED = 130
 # --help groups: (title, first field of the group); fields follow RunConfig's order
 HELP_GROUPS = (("algorithm and environment", "algorithm"), ("devices and seeds", "num_devices"),
                ("networks", "actor_hidden"), ("optimisation and replay", "actor_lr"),
-               ("KDAC: target, clipping, acting (paper eqs. 23-29)", "eta"),
-               ("baselines: TD3, SAC, TQC (paper Section IV)", "policy_noise"),
+               ("KDAC: target, clipping (paper eqs. 23-29); acting, every algorithm", "eta"),
+               ("baselines (paper Section IV)", "policy_noise"),
                ("logging, evaluation, checkpoints", "log_every"))
 CHOICES = {"algorithm": "{" + ",".join(config_lib.ALGORITHMS) + "}", "backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
            "matmul_dtype": "{float32,bfloat16}",
@@ -32,12 +32,12 @@ def _metavar(name: str, default) -> str:
     return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}[type(default)]
 
 
-def _presets_asked(argv) -> tuple[str, str]:
-    """The --env and --algorithm of a command line (the defaults where not given), read before the
-    full parse so that --help can show their presets' values."""
+def _presets_asked(argv) -> tuple[str, str | None]:
+    """The --env (its default where not given) and --algorithm (None where not given) of a command
+    line, read before the full parse so that --help can show their presets' values."""
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     early.add_argument("--env", default=config_lib.RunConfig().env)
-    early.add_argument("--algorithm", default=config_lib.RunConfig().algorithm)
+    early.add_argument("--algorithm", default=None)
     asked = early.parse_known_args(argv)[0]
     return asked.env, asked.algorithm
 
@@ -58,7 +58,9 @@ def _shown(value) -> str:
 def build_parser(env: str | None = None, algorithm: str | None = None) -> argparse.ArgumentParser:
     """The train.py parser; --help shows each field's default and, where `env`'s or `algorithm`'s
     preset sets it, the preset's value (`default 64; point_mass preset: 8`, `default 'target';
-    td3 preset: 'online'`)."""
+    td3 preset: 'online'`), and which algorithms read a field that only some do. Given an
+    `algorithm`, it lists that algorithm's fields alone: the others' flags still parse, so that
+    the config's check refuses them naming the algorithm they belong to."""
     parser = argparse.ArgumentParser(
         prog="train.py", allow_abbrev=False,
         description="Train KDAC or a baseline (--algorithm) on MJX, gymnasium or local environments. "
@@ -76,14 +78,15 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
     docs = config_lib.field_docs()
     defaults = config_lib.RunConfig()
     in_presets = config_lib.preset_fields()
+    foreign = set(config_lib.foreign_fields(algorithm)) if algorithm in config_lib.ALGORITHMS else set()
     env, algorithm = env or defaults.env, algorithm or defaults.algorithm
     preset = _preset(config_lib.preset_path(env))
     algorithm_preset = _preset(config_lib.CONFIG_DIR / "algorithms" / f"{algorithm}.yaml")
     starts = dict((first, title) for title, first in HELP_GROUPS)
     group = parser
     for name in config_lib.field_names():
-        if name in starts:
-            group = parser.add_argument_group(starts[name])
+        if name in starts:  # the KDAC group holds only the acting fields for another algorithm
+            group = parser.add_argument_group("acting" if name in foreign and name == "eta" else starts[name])
         default = getattr(defaults, name)
         note = f"default {_shown(default)}"
         if name in preset and name != "env":
@@ -92,8 +95,10 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
             note += "; set by some presets"
         if name in algorithm_preset and name != "algorithm":  # read after the env's: it wins
             note += f"; {algorithm} preset: {_shown(algorithm_preset[name])}"
+        if config_lib.owners(name):
+            note += f"; read by {', '.join(config_lib.owners(name))}"
         group.add_argument(f"--{name}", metavar=_metavar(name, default), default=None,
-                           help=f"{docs.get(name, '')} ({note})")
+                           help=argparse.SUPPRESS if name in foreign else f"{docs.get(name, '')} ({note})")
     return parser
 
 

@@ -24,10 +24,46 @@ FLOAT32_MAX = 3.4028234663852886e38
 FLOAT32_TINY = 1.1754943508222875e-38  # the smallest normal float32
 HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
-ALGORITHMS = {"kdac": ("k_start", "k_end", "eta"), "ddpg": (), "td3": (), "sac": (), "tqc": (),
-              "sdpg": ()}
-"""Algorithm name -> the fields its learner takes traced (`kdac_jax.algorithms` has the learners):
-what a sweep may vary, since the agents of one compiled program can differ only in those."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AlgorithmFields:
+    """The settings one algorithm has beside those every algorithm reads (env, networks, optimiser,
+    replay, acting, logging)."""
+
+    owns: tuple[str, ...] = ()
+    """Fields that only some algorithms read, this one among them; a config for another algorithm
+    must leave them at their defaults (`foreign_fields`)."""
+    traced: tuple[str, ...] = ()
+    """Of those, the ones its learner takes traced: what a sweep may vary, since the agents of one
+    compiled program can differ only in those."""
+
+
+ALGORITHMS = {
+    "kdac": AlgorithmFields(
+        owns=("num_quantiles", "quantile_head", "eta", "k_start", "k_end", "k_decay", "mc_samples",
+              "mc_noise_mean", "mc_noise_std", "mc_clip_actions", "sort_kernel", "target_kernel",
+              "target_dtype", "kl_regularization", "huber_kappa"),
+        traced=("k_start", "k_end", "eta")),
+    "ddpg": AlgorithmFields(),
+    "td3": AlgorithmFields(owns=("policy_noise", "noise_clip", "policy_delay")),
+    "sac": AlgorithmFields(owns=("init_alpha", "alpha_lr")),
+    "tqc": AlgorithmFields(owns=("num_quantiles", "init_alpha", "alpha_lr", "num_critics", "drop_share")),
+    "sdpg": AlgorithmFields(owns=("num_quantiles", "huber_kappa")),
+}
+"""Algorithm name -> its own fields: the one list of algorithm names (`kdac_jax.algorithms` has
+their learners under the same names, in the same order)."""
+
+
+def owners(field: str) -> list[str]:
+    """The algorithms that read `field`, where only some do; [] for a field every algorithm reads."""
+    return [name for name, fields in ALGORITHMS.items() if field in fields.owns]
+
+
+def foreign_fields(algorithm: str) -> list[str]:
+    """Fields that other algorithms read and `algorithm` does not, in RunConfig's order."""
+    own = set(ALGORITHMS[algorithm].owns)
+    return [f for f in field_names() if owners(f) and f not in own]
 QUANTILE_HEADS = ("free", "monotone")
 """Critic output layers (`networks.QuantileCritic`)."""
 SORT_KERNELS = ("xla", "cuda")
@@ -77,7 +113,8 @@ class RunConfig:
 
     algorithm: str = _state("kdac")
     """The learner: kdac (the paper's), or a baseline of its Section IV (`kdac_jax.algorithms`);
-    each reads the fields its module's docstring names and ignores the others."""
+    each reads the shared fields and its own (`ALGORITHMS`), and a config that sets another
+    algorithm's field is refused."""
     env: str = _state("ant")
     """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), one of the two cheap
     local ones (`point_mass`, a 2-D reaching task; `cartpole`, balancing), or gym:<id> for a
@@ -226,7 +263,7 @@ class RunConfig:
     @property
     def sweepable(self) -> tuple[str, ...]:
         """The fields this run's learner takes traced (`ALGORITHMS`), which a sweep may vary."""
-        return ALGORITHMS.get(self.algorithm, ())
+        return ALGORITHMS[self.algorithm].traced if self.algorithm in ALGORITHMS else ()
 
     @property
     def host_env(self) -> bool:
@@ -354,6 +391,11 @@ class RunConfig:
                 raise ConfigError(f"{field}={getattr(self, field)!r} is invalid: {allowed}")
 
         need(self.algorithm in ALGORITHMS, "algorithm", f"must be one of {', '.join(ALGORITHMS)}")
+        for field in foreign_fields(self.algorithm):  # a setting that would do nothing is refused
+            default = RunConfig.__dataclass_fields__[field].default
+            need(getattr(self, field) == default, field,
+                 f"it belongs to {' and '.join(owners(field))}, and algorithm={self.algorithm!r} does "
+                 f"not read it (leave it out: its default is {default!r})")
 
         for field in (f.name for f in dataclasses.fields(self)):
             value = getattr(self, field)
@@ -638,6 +680,8 @@ def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
     algorithm = overrides.get("algorithm", from_file.get("algorithm", RunConfig.algorithm))
     algorithm_preset = CONFIG_DIR / "algorithms" / f"{algorithm}.yaml"
     from_algorithm = load_yaml(algorithm_preset) if algorithm_preset.is_file() else {}
+    if algorithm in ALGORITHMS:  # an env preset sets KDAC's fields: another algorithm drops them
+        from_preset = {k: v for k, v in from_preset.items() if k not in foreign_fields(algorithm)}
     values = {**from_preset, **from_algorithm, **from_file, **overrides}
     return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
 
@@ -651,3 +695,13 @@ def from_dict(values: dict) -> RunConfig:
     if unknown:
         raise ConfigError(f"unknown config fields {unknown}")
     return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
+
+
+def from_saved(values: dict) -> RunConfig:
+    """A run directory's saved config: as `from_dict`, except that fields of other algorithms are
+    taken at their defaults, since they did nothing (a run saved before algorithms owned their
+    fields recorded the env preset's KDAC values with a baseline); a resume's flags go through
+    `from_dict` and are refused there."""
+    algorithm = values.get("algorithm", RunConfig.algorithm)
+    foreign = foreign_fields(algorithm) if algorithm in ALGORITHMS else []
+    return from_dict({k: v for k, v in values.items() if k not in foreign})

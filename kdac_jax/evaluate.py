@@ -287,7 +287,7 @@ def main(argv=None) -> int:
         from kdac_jax.run_dir import setting_of
 
         try:
-            saved = config_lib.from_dict(config_lib.load_yaml(pathlib.Path(args.run_dir) / "config.yaml"))
+            saved = config_lib.from_saved(config_lib.load_yaml(pathlib.Path(args.run_dir) / "config.yaml"))
         except config_lib.ConfigError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2

@@ -237,7 +237,7 @@ def resume_config(run_dir, overrides: dict) -> config_lib.RunConfig:
                                   " nothing was changed: move it away (the run writes it again), then resume")
     if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
         _refuse_logs_without_checkpoint(run_dir)
-        saved = config_lib.from_dict(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))
+        saved = config_lib.from_saved(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))
     else:
         saved = checkpoint.load_config(run_dir)
     swept = sorted({name for setting in saved.sweep_settings() for name in setting} & set(overrides))

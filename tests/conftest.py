@@ -51,7 +51,7 @@ def pytest_unconfigure(config):
         shutil.rmtree(made, ignore_errors=True)
 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
 
-from kdac_jax.config import RunConfig  # noqa: E402
+from kdac_jax.config import ALGORITHMS, RunConfig, foreign_fields  # noqa: E402
 
 TINY = dict(env="point_mass", num_envs=4, total_steps=4000, episode_length=50,
             actor_hidden=(32, 32), critic_hidden=(32, 32), num_quantiles=8, mc_samples=4,
@@ -66,9 +66,16 @@ class TraceCounter(collections.Counter):
         self[name] += 1
 
 
+def tiny(overrides: dict) -> dict:
+    """TINY with `overrides`, less TINY's sizes that the chosen algorithm does not read (KDAC's
+    Monte-Carlo samples for TD3), which its config would refuse."""
+    foreign = foreign_fields(overrides.get("algorithm", RunConfig.algorithm))
+    return {**{k: v for k, v in TINY.items() if k not in foreign}, **overrides}
+
+
 def tiny_config(**overrides) -> RunConfig:
     """Tiny sizes that compile and run in seconds on a CPU."""
-    return RunConfig(**{**TINY, **overrides}).validate()
+    return RunConfig(**tiny(overrides)).validate()
 
 
 def random_transitions(key, batch: int, obs_size: int, action_size: int):
@@ -95,9 +102,19 @@ def cli_flags(**overrides) -> list[str]:
             return "[" + ", ".join(map(str, value)) + "]"
         return str(value)
 
-    values = {**TINY, **overrides}
+    values = tiny(overrides)
     return [item for name, value in values.items() for item in (f"--{name}", text(value))] + [
         "--no_progress"]
+
+
+def flags_for(flags: list[str], args: list[str]) -> list[str]:
+    """`flags` (of `cli_flags`) for the algorithm that `args` name with --algorithm: without the
+    `--field value` pairs of fields it does not read, which its config would refuse."""
+    algorithm = args[args.index("--algorithm") + 1] if "--algorithm" in args else RunConfig.algorithm
+    if algorithm not in ALGORITHMS:
+        return flags
+    foreign = {f"--{name}" for name in foreign_fields(algorithm)}
+    return [flag for i, flag in enumerate(flags) if flag not in foreign and (i == 0 or flags[i - 1] not in foreign)]
 
 
 # numpy references of the paper's math (eqs. 25 and 27), shared by the loss and learner tests

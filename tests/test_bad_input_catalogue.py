@@ -15,7 +15,7 @@ import sys
 
 import pytest
 
-from conftest import cli_flags
+from conftest import cli_flags, flags_for
 from kdac_jax import cli
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -221,8 +221,8 @@ CASES = [
      "cannot resume: the checkpoint was made with a different num_quantiles (4 -> 8)"),
     ("resume_changing_a_finished_warmup", lambda d: ["--resume", str(d / "run"), "--warmup_steps", "350"],
      "cannot resume: the checkpoint was made with a different warmup_steps (200 -> 350)"),
-    ("resume_changing_the_initial_temperature", lambda d: ["--resume", str(d / "run"), "--init_alpha", "5"],
-     "cannot resume: the checkpoint was made with a different init_alpha (1.0 -> 5.0)"),
+    ("resume_setting_another_algorithms_field", lambda d: ["--resume", str(d / "run"), "--init_alpha", "5"],
+     "init_alpha=5.0 is invalid: it belongs to sac and tqc, and algorithm='kdac' does not read it"),
     ("resume_corrupt", lambda d: (corrupt(d / "run", "zero"), [*EXTEND, str(d / "run")])[-1],
      "no checkpoint can be restored: checkpoint 600 in"),
     ("resume_truncated", lambda d: (corrupt(d / "run", "truncate"), [*EXTEND, str(d / "run")])[-1],
@@ -271,9 +271,9 @@ def check_refused(case, finished_run, tmp_path, launch):
     if "--resume" in args:
         code, stderr = launch(args)
     elif "--output_dir" in args:
-        code, stderr = launch([*BASE, *args])
+        code, stderr = launch([*flags_for(BASE, args), *args])
     else:
-        code, stderr = launch([*BASE, "--output_dir", str(tmp_path / "new"), *args])
+        code, stderr = launch([*flags_for(BASE, args), "--output_dir", str(tmp_path / "new"), *args])
     assert code == 2, (code, stderr)
     assert "Traceback" not in stderr
     errors = [line for line in stderr.splitlines() if "error:" in line]

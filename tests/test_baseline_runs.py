@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from kdac_jax import checkpoint, evaluate, runner
-from kdac_jax.config import ALGORITHMS, make_config
+from kdac_jax.config import ALGORITHMS, foreign_fields, make_config
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import initial_key, make_train
 
@@ -23,7 +23,8 @@ LEARNING = dict(num_envs=8, warmup_steps=1000, batch_size=64, actor_hidden=(64, 
 
 
 def learning_config(algorithm, **overrides):
-    return make_config({"algorithm": algorithm, **LEARNING, **overrides})
+    sizes = {k: v for k, v in LEARNING.items() if k not in foreign_fields(algorithm)}
+    return make_config({"algorithm": algorithm, **sizes, **overrides})
 
 
 @pytest.mark.parametrize("algorithm", BASELINES)

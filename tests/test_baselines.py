@@ -22,7 +22,7 @@ import pytest
 
 from kdac_jax import algorithms, networks
 from kdac_jax.algorithms import sac, sdpg, td3, tqc
-from kdac_jax.config import ALGORITHMS, make_config
+from kdac_jax.config import ALGORITHMS, foreign_fields, make_config
 from kdac_jax.learner import Step
 
 from conftest import random_transitions
@@ -36,8 +36,12 @@ def make_batch(key):
 
 
 def baseline_config(algorithm, **overrides):
-    return make_config({"env": "point_mass", "algorithm": algorithm, "num_quantiles": 8,
-                        "actor_hidden": (16, 16), "critic_hidden": (16, 16), **overrides})
+    """Small networks and 8 atoms, with `overrides`; of both, the fields `algorithm` does not read
+    are left out (tests pass e.g. TQC's num_critics for SAC and TQC alike)."""
+    values = {"num_quantiles": 8, "actor_hidden": (16, 16), "critic_hidden": (16, 16), **overrides}
+    foreign = foreign_fields(algorithm)
+    return make_config({"env": "point_mass", "algorithm": algorithm,
+                        **{k: v for k, v in values.items() if k not in foreign}})
 
 
 def np_huber_quantile_loss(q, target):

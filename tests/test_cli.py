@@ -43,7 +43,7 @@ def test_help_documents_every_flag():
     assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
     assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
     assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
-    assert "(default 1.0; ant preset: 1.0)" in " ".join(proc.stdout.split())  # the default env's
+    assert "(default 1.0; ant preset: 1.0; read by kdac)" in " ".join(proc.stdout.split())  # the default env's
 
 
 def test_help_shows_the_chosen_envs_preset_values_and_every_local_env():

@@ -8,7 +8,7 @@ import pytest
 
 from kdac_jax import checkpoint, config as config_lib, runner
 from kdac_jax.cli import main
-from kdac_jax.config import ConfigError, make_config
+from kdac_jax.config import ConfigError, foreign_fields, make_config
 from kdac_jax.envs import check_env_name
 from kdac_jax.host_envs import HostVectorEnv
 from kdac_jax.metrics_log import read_metrics
@@ -32,7 +32,7 @@ def flags(values: dict) -> list[str]:
                                             ("gym:BipedalWalker-v3", "kdac"),
                                             ("gym:Swimmer-v5", "sac")])  # a sampling actor on the host
 def test_cli_run_logs_evaluates_checkpoints_and_exports(env, algorithm, tmp_path, capsys):
-    code = main(["--env", env, "--algorithm", algorithm, *flags(TINY), "--output_dir",
+    code = main(["--env", env, "--algorithm", algorithm, *flags({k: v for k, v in TINY.items() if k not in foreign_fields(algorithm)}), "--output_dir",
                  str(tmp_path), "--run_name", "r", "--no_progress"])
     assert code == 0, capsys.readouterr().err
     run_dir = tmp_path / "r"

@@ -20,7 +20,7 @@ from kdac_jax import checkpoint, cli, runner
 from kdac_jax import run_dir as run_dir_lib
 from kdac_jax.metrics_log import MetricsLog, read_metrics
 
-from conftest import cli_flags, small_filesystem, tiny_config
+from conftest import cli_flags, flags_for, small_filesystem, tiny_config
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SMALL = dict(episode_length=20, actor_hidden=(16,), critic_hidden=(16,), num_quantiles=4,
@@ -285,7 +285,7 @@ def test_out_of_device_memory_names_the_sizes_and_leaves_no_run_dir(tmp_path, mo
     assert "critic_hidden=[16], num_quantiles=4, mc_samples=2)" in err  # KDAC's own sizes too
     assert not (tmp_path / "m").exists()
     # TQC's critics are named where they make the program large (2,000 critics: 737 GB)
-    assert cli.main([*FLAGS, "--algorithm", "tqc", "--num_critics", "2000", "--output_dir",
+    assert cli.main([*flags_for(FLAGS, ["--algorithm", "tqc"]), "--algorithm", "tqc", "--num_critics", "2000", "--output_dir",
                      str(tmp_path), "--run_name", "t"]) == cli.EXIT_BAD_INPUT
     assert "num_critics=2000, num_quantiles=4)" in capsys.readouterr().err
 
