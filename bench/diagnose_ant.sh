@@ -12,9 +12,10 @@ out=${1:?usage: diagnose_ant.sh OUT_DIR VARIANT...}; shift
 seeds=${SEEDS:-1} steps=${STEPS:-200000} env=${ENV:-ant}
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
-reduced=(--env "$env" --num_envs 16 --num_quantiles 25 --mc_samples 10 --update_ratio 0.25
+reduced=(--env "$env" --num_envs 16 --update_ratio 0.25
          --total_steps "$steps" --eval_every 20000 --log_every 10000 --num_seeds "$seeds")
 for variant in "$@"; do
+  sizes=(--num_quantiles 25 --mc_samples 10)  # KDAC's reduced sizes; a baseline takes those it reads
   case $variant in
     kdac) flags=() ;;                                              # the preset, reduced
     no_kl) flags=(--kl_regularization false) ;;                    # no Monte-Carlo target
@@ -35,7 +36,8 @@ for variant in "$@"; do
     actor_lr1e4) flags=(--actor_lr 1e-4) ;;
     monotone) flags=(--quantile_head monotone) ;;                  # no sorts (speed option)
     bf16) flags=(--matmul_dtype bfloat16) ;;                       # bf16 products (speed option)
-    ddpg|td3|sac|tqc|sdpg) flags=(--algorithm "$variant") ;;        # the baselines, same trainer
+    ddpg|td3|sac) flags=(--algorithm "$variant"); sizes=() ;;       # the baselines, same trainer
+    tqc|sdpg) flags=(--algorithm "$variant"); sizes=(--num_quantiles 25) ;;
     brax_sac)
       python bench/brax_sac_run.py --env "$env" --seeds "$(seq -s, 0 $((seeds - 1)))" \
         --total_steps "$steps" --num_envs 16 --updates_per_env_step 4 --num_evals $((steps / 20000 + 1)) \
@@ -43,6 +45,6 @@ for variant in "$@"; do
       continue ;;
     *) echo "unknown variant $variant" >&2; exit 2 ;;
   esac
-  python train.py "${reduced[@]}" "${flags[@]}" ${EXTRA:-} --output_dir "$out" --run_name "$variant" \
+  python train.py "${reduced[@]}" "${sizes[@]}" "${flags[@]}" ${EXTRA:-} --output_dir "$out" --run_name "$variant" \
     --no_progress 2>&1 | grep --line-buffered -v -i -e warning -e 'warn(' -e 'import warp'
 done

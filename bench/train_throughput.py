@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from common import (add_set_argument, block, compiled_chunk, peak_memory_bytes, set_overrides,
                     shim_device_put_replicated, steady_chunks, write_results)
-from kdac_jax.config import make_config
+from kdac_jax.config import foreign_fields, make_config
 from kdac_jax.trainer import initial_key, make_train
 
 
@@ -25,8 +25,10 @@ def ours(args, algorithm: str) -> dict:
                      batch_size=args.batch_size, num_quantiles=args.num_quantiles,
                      mc_samples=args.mc_samples, warmup_steps=args.warmup_steps,
                      log_every=args.chunk_env_steps * args.num_envs, num_devices=args.num_devices,
-                     num_seeds=args.num_seeds, sweep=args.sweep, **set_overrides(args.set))
-    config = make_config(overrides)
+                     num_seeds=args.num_seeds, sweep=args.sweep)
+    # the script's KDAC sizes go to the algorithms that read them; --set goes to every algorithm
+    overrides = {k: v for k, v in overrides.items() if k not in foreign_fields(algorithm)}
+    config = make_config({**overrides, **set_overrides(args.set)})
     t = time.perf_counter()
     trainer = make_train(config)
     carry = block(trainer.warmup(trainer.init(initial_key(config))))

@@ -5,6 +5,7 @@ a resumed run repeats exactly what an uninterrupted one does.
 """
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import json
 import os
@@ -336,8 +337,12 @@ def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
         if reason is None:  # e.g. the caller's on_record raised: the run dir still says what ran
             _try_summary(sinks, records, env_steps, f"failed: {type(err).__name__}: {err}")
             raise
-        # the disk filled up, a file-size limit, the folder went away: what is on disk stays valid
-        checkpoint.remove_incomplete(run_dir)  # the half-written one: its space lets the summary in
+        # the disk filled up, a file-size limit, the folder went away: what is on disk stays valid.
+        # Orbax's writes still in flight end first (they would take the space back), then the
+        # half-written checkpoint goes: its space lets the summary in
+        with contextlib.suppress(Exception):
+            checkpointer.close()
+        checkpoint.remove_incomplete(run_dir)
         _try_summary(sinks, records, env_steps, f"cannot write: {reason}")
         raise RunDirError(f"cannot write to run directory {str(run_dir)!r}: {reason}; "
                           f"{_kept(saved_at)}") from None
