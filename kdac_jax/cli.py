@@ -21,7 +21,7 @@ HELP_GROUPS = (("algorithm and environment", "algorithm"), ("devices and seeds",
 CHOICES = {"algorithm": "{" + ",".join(config_lib.ALGORITHMS) + "}", "backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
            "matmul_dtype": "{float32,bfloat16}",
            "sort_kernel": "{xla,cuda}", "target_kernel": "{auto,xla,cuda}", "quantile_head": "{free,monotone}",
-           "act_with": "{target,online}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
+           "act_with": "{" + ",".join(config_lib.ACT_WITH) + "}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 
 
 def _metavar(name: str, default) -> str:
@@ -29,7 +29,7 @@ def _metavar(name: str, default) -> str:
         return CHOICES[name]
     if isinstance(default, tuple):
         return "[INT,...]"
-    return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}[type(default)]
+    return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR", type(None): "FLOAT"}[type(default)]
 
 
 def _presets_asked(argv) -> tuple[str, str | None]:
@@ -52,13 +52,16 @@ def _preset(path) -> dict:
 def _shown(value) -> str:
     if isinstance(value, (tuple, list)):
         return "[" + ", ".join(map(str, value)) + "]"
+    if value is None:
+        return "null"
     return str(value).lower() if isinstance(value, bool) else repr(value)
 
 
 def build_parser(env: str | None = None, algorithm: str | None = None) -> argparse.ArgumentParser:
-    """The train.py parser; --help shows each field's default and, where `env`'s or `algorithm`'s
-    preset sets it, the preset's value (`default 64; point_mass preset: 8`, `default 'target';
-    td3 preset: 'online'`), and which algorithms read a field that only some do. Given an
+    """The train.py parser; --help shows each field's default and, where `env`'s preset sets it,
+    the preset's value (`default 64; point_mass preset: 8`), what an acting field's auto default
+    means for `algorithm` (`default 'auto', for td3 'online'`), and which algorithms read a field
+    that only some do. Given an
     `algorithm`, it lists that algorithm's fields alone: the others' flags still parse, so that
     the config's check refuses them naming the algorithm they belong to."""
     parser = argparse.ArgumentParser(
@@ -66,8 +69,8 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
         description="Train KDAC or a baseline (--algorithm) on MJX, gymnasium or local environments. "
                     "Each value comes from, last one winning: the paper's defaults (shown below), "
                     "the env's preset (configs/<env>.yaml; each field shows the chosen --env's "
-                    "preset value), the algorithm's preset (configs/algorithms/<algorithm>.yaml), "
-                    "--config FILE, then these flags. Values use YAML syntax.")
+                    "preset value), --config FILE, then these flags; the acting fields left at "
+                    "auto/null take the algorithm's own values. Values use YAML syntax.")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="YAML file of config fields applied over the env preset")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
@@ -81,7 +84,7 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
     foreign = set(config_lib.foreign_fields(algorithm)) if algorithm in config_lib.ALGORITHMS else set()
     env, algorithm = env or defaults.env, algorithm or defaults.algorithm
     preset = _preset(config_lib.preset_path(env))
-    algorithm_preset = _preset(config_lib.CONFIG_DIR / "algorithms" / f"{algorithm}.yaml")
+    chosen = config_lib.ALGORITHMS.get(algorithm)
     starts = dict((first, title) for title, first in HELP_GROUPS)
     group = parser
     for name in config_lib.field_names():
@@ -93,8 +96,8 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
             note += f"; {env} preset: {_shown(preset[name])}"
         elif name in in_presets:
             note += "; set by some presets"
-        if name in algorithm_preset and name != "algorithm":  # read after the env's: it wins
-            note += f"; {algorithm} preset: {_shown(algorithm_preset[name])}"
+        if name in ("act_with", "explore_noise") and chosen:  # what auto / null means here
+            note += f", for {algorithm} {_shown(getattr(chosen, name))}"
         if config_lib.owners(name):
             note += f"; read by {', '.join(config_lib.owners(name))}"
         group.add_argument(f"--{name}", metavar=_metavar(name, default), default=None,

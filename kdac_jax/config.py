@@ -37,6 +37,11 @@ class AlgorithmFields:
     traced: tuple[str, ...] = ()
     """Of those, the ones its learner takes traced: what a sweep may vary, since the agents of one
     compiled program can differ only in those."""
+    act_with: str = "online"
+    """Its actor that collects experience where the config leaves `act_with` at auto."""
+    explore_noise: float = 0.1
+    """Its acting noise std where the config leaves `explore_noise` unset (None): the paper's
+    baselines explore with N(0, 0.1) noise on the online actor (its Table II)."""
 
 
 ALGORITHMS = {
@@ -44,15 +49,19 @@ ALGORITHMS = {
         owns=("num_quantiles", "quantile_head", "eta", "k_start", "k_end", "k_decay", "mc_samples",
               "mc_noise_mean", "mc_noise_std", "mc_clip_actions", "sort_kernel", "target_kernel",
               "target_dtype", "kl_regularization", "huber_kappa"),
-        traced=("k_start", "k_end", "eta")),
+        traced=("k_start", "k_end", "eta"), act_with="target", explore_noise=0.0),  # Algorithm 1
     "ddpg": AlgorithmFields(),
     "td3": AlgorithmFields(owns=("policy_noise", "noise_clip", "policy_delay")),
-    "sac": AlgorithmFields(owns=("init_alpha", "alpha_lr")),
-    "tqc": AlgorithmFields(owns=("num_quantiles", "init_alpha", "alpha_lr", "num_critics", "drop_share")),
+    # a stochastic actor with no target copy explores by sampling its online policy
+    "sac": AlgorithmFields(owns=("init_alpha", "alpha_lr"), explore_noise=0.0),
+    "tqc": AlgorithmFields(owns=("num_quantiles", "init_alpha", "alpha_lr", "num_critics", "drop_share"),
+                           explore_noise=0.0),
     "sdpg": AlgorithmFields(owns=("num_quantiles", "huber_kappa")),
 }
-"""Algorithm name -> its own fields: the one list of algorithm names (`kdac_jax.algorithms` has
-their learners under the same names, in the same order)."""
+"""Algorithm name -> its own fields and acting defaults: the one list of algorithm names
+(`kdac_jax.algorithms` has their learners under the same names, in the same order). An algorithm's
+defaults live here, not in a preset file, so that they apply however a config is made (flags, YAML,
+`RunConfig(algorithm=...)`, `dataclasses.replace`)."""
 
 
 def owners(field: str) -> list[str]:
@@ -70,6 +79,8 @@ SORT_KERNELS = ("xla", "cuda")
 """How the free head's quantiles are sorted (`learner.quantile_sort`)."""
 CUDA_SORT_MAX_ROW = 512
 """Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/kernels/csrc/row_sort.cu`)."""
+ACT_WITH = ("auto", "target", "online")
+"""The actor that collects experience (`RunConfig.acting_actor`)."""
 TARGET_KERNELS = ("auto", "xla", "cuda")
 """How the per-state part of the KL target is computed (`fused_target.resolve`)."""
 FUSED_TARGET_MAX_ROW = 512
@@ -109,7 +120,7 @@ class RunConfig:
     """Every knob of a run, whichever algorithm it trains (`algorithm`): the environment, the
     networks, the replay and optimiser settings they share, each algorithm's own settings, and the
     logging, checkpoints and output. Defaults are KDAC's paper's (Tables II and III, ant preset);
-    a baseline's preset (configs/algorithms/<name>.yaml) changes what differs for it."""
+    the acting fields' defaults are each algorithm's own (`ALGORITHMS`), read where the run acts."""
 
     algorithm: str = _state("kdac")
     """The learner: kdac (the paper's), or a baseline of its Section IV (`kdac_jax.algorithms`);
@@ -216,11 +227,14 @@ class RunConfig:
     """False gives the "no KL" ablation: target r + gamma (1 - d) sorted theta(s', a')."""
     huber_kappa: float = 1.0
     """kappa of the Huber loss (eq. 17)."""
-    explore_noise: float = 0.0
-    """Std of Gaussian noise added to the acting actor's action (the paper adds none)."""
-    act_with: str = "target"
-    """Actor that collects experience: target, pi(s; phi-) as in the paper's Algorithm 1, or
-    online, pi(s; phi) as in DDPG and TD3."""
+    explore_noise: float | None = None
+    """Std of Gaussian noise added to the acting actor's action; null (None, the default): the
+    algorithm's, none for kdac (the paper adds none), 0.1 for ddpg, td3 and sdpg (the paper's
+    Table II); sac and tqc explore by sampling their policy and take none."""
+    act_with: str = "auto"
+    """Actor that collects experience: target, pi(s; phi-) as in the paper's Algorithm 1, online,
+    pi(s; phi) as in DDPG and TD3, or auto (the default): the algorithm's, target for kdac, online
+    for the others."""
     policy_noise: float = 0.2
     """TD3: std of the target policy smoothing noise added to pi(s'; phi-) (Fujimoto et al. 2018)."""
     noise_clip: float = 0.5
@@ -342,6 +356,16 @@ class RunConfig:
         return self.quantile_head == "monotone"
 
     @property
+    def acting_actor(self) -> str:
+        """The actor that collects experience: `act_with`, auto resolved for the algorithm."""
+        return ALGORITHMS[self.algorithm].act_with if self.act_with == "auto" else self.act_with
+
+    @property
+    def acting_noise(self) -> float:
+        """The acting noise std: `explore_noise`, None resolved for the algorithm."""
+        return ALGORITHMS[self.algorithm].explore_noise if self.explore_noise is None else self.explore_noise
+
+    @property
     def is_sweep(self) -> bool:
         """Whether `sweep` names any axis (its settings then log to sweep/<setting>/)."""
         return bool(self.sweep.split())
@@ -437,8 +461,9 @@ class RunConfig:
         need(0.0 <= self.k_end < 1.0, "k_end", "must be in [0, 1)")
         need(self.k_end <= self.k_start, "k_end", f"must be <= k_start={self.k_start}")
         need(self.mc_noise_std >= 0, "mc_noise_std", "must be >= 0")
-        need(self.explore_noise >= 0, "explore_noise", "must be >= 0")
-        need(self.act_with in ("target", "online"), "act_with", "must be target or online")
+        need(self.explore_noise is None or self.explore_noise >= 0, "explore_noise",
+             "must be >= 0 (or null: the algorithm's)")
+        need(self.act_with in ACT_WITH, "act_with", f"must be {', '.join(ACT_WITH[:-1])} or {ACT_WITH[-1]}")
         need(self.policy_noise >= 0, "policy_noise", "must be >= 0")
         need(self.noise_clip >= 0, "noise_clip", "must be >= 0")
         need(self.policy_delay >= 1, "policy_delay", "must be a positive integer")
@@ -450,9 +475,9 @@ class RunConfig:
                  f"must leave atoms in the target: round(drop_share x num_quantiles) = {dropped} "
                  f"of num_quantiles={self.num_quantiles} per critic would be dropped")
         if self.algorithm in ("sac", "tqc"):  # a stochastic actor explores by sampling
-            need(self.act_with == "online", "act_with",
-                 f"must be online for algorithm={self.algorithm} (it has no target actor)")
-            need(self.explore_noise == 0, "explore_noise",
+            need(self.acting_actor == "online", "act_with",
+                 f"must be online or auto for algorithm={self.algorithm} (it has no target actor)")
+            need(self.acting_noise == 0, "explore_noise",
                  f"must be 0 for algorithm={self.algorithm}, which explores by sampling its policy")
         need(self.update_ratio > 0, "update_ratio", "must be > 0")
         need(abs(self.update_ratio * self.num_envs - self.updates_per_env_step) < 1e-9
@@ -539,8 +564,9 @@ def _check_types(config: RunConfig) -> None:
     hints = typing.get_type_hints(RunConfig)
     for field in dataclasses.fields(config):
         value, hint = getattr(config, field.name), hints[field.name]
-        if hint is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if hint in (float, float | None):
+            ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+                  or value is None and hint != float)
         elif hint is int:
             ok = isinstance(value, int) and not isinstance(value, bool)
         elif hint == tuple[int, ...]:
@@ -553,7 +579,7 @@ def _check_types(config: RunConfig) -> None:
 
 
 def _type_name(hint) -> str:
-    return "list of int" if hint == tuple[int, ...] else hint.__name__
+    return {tuple[int, ...]: "list of int", float | None: "float or null"}.get(hint) or hint.__name__
 
 
 def state_fields() -> tuple[str, ...]:
@@ -601,7 +627,7 @@ def _coerce(name: str, value):
         value = [v.item() if type(v).__module__ == "numpy" and getattr(v, "shape", None) == () else v
                  for v in value]
         value = [int(v) if isinstance(v, float) and v.is_integer() else v for v in value]
-    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+    if hint in (float, float | None) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if hint is int and isinstance(value, float) and value.is_integer():  # 1e6
         return int(value)
@@ -655,8 +681,8 @@ def load_yaml(path, allow_empty: bool = True) -> dict:
 
 
 def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
-    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < algorithm preset
-    (configs/algorithms/<algorithm>.yaml, where one exists) < file < overrides.
+    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < file < overrides;
+    the algorithm's own defaults (`ALGORITHMS`) fill what is left at auto.
 
     The preset is chosen by the env named in the overrides (or in `config_file`); the envs of
     PRESET_ENVS must find theirs, any other env uses the defaults.
@@ -678,11 +704,9 @@ def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
                           "(a broken install?); reinstall kdac-jax")
     from_preset = load_yaml(preset_path(env)) if preset_path(env).is_file() else {}
     algorithm = overrides.get("algorithm", from_file.get("algorithm", RunConfig.algorithm))
-    algorithm_preset = CONFIG_DIR / "algorithms" / f"{algorithm}.yaml"
-    from_algorithm = load_yaml(algorithm_preset) if algorithm_preset.is_file() else {}
     if algorithm in ALGORITHMS:  # an env preset sets KDAC's fields: another algorithm drops them
         from_preset = {k: v for k, v in from_preset.items() if k not in foreign_fields(algorithm)}
-    values = {**from_preset, **from_algorithm, **from_file, **overrides}
+    values = {**from_preset, **from_file, **overrides}
     return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
 
 

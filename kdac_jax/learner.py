@@ -120,15 +120,16 @@ def deterministic_policy(config, action_size: int) -> Policy:
 
 
 def deterministic_act(config, policy: Policy) -> Callable:
-    """Acting with a deterministic actor: the target actor pi(s; phi-) (`act_with=target`, the
-    paper's Algorithm 1) or the online one pi(s; phi), plus N(0, explore_noise^2) noise, clipped
-    to the action bounds."""
+    """Acting with a deterministic actor: the target actor pi(s; phi-) (the paper's Algorithm 1)
+    or the online one pi(s; phi) (`RunConfig.acting_actor`), plus N(0, sigma^2) noise
+    (`RunConfig.acting_noise`), clipped to the action bounds."""
+    actor, noise_std = config.acting_actor, config.acting_noise
 
     def act(state, obs, key):
-        params = state.target_actor_params if config.act_with == "target" else state.actor_params
+        params = state.target_actor_params if actor == "target" else state.actor_params
         action = policy.apply(params, obs)
-        if config.explore_noise > 0:
-            noise = config.explore_noise * jax.random.normal(key, action.shape)
+        if noise_std > 0:
+            noise = noise_std * jax.random.normal(key, action.shape)
             action = jnp.clip(action + noise, -1.0, 1.0)
         return action
 

@@ -44,7 +44,7 @@ def traced_functions(config) -> str:
 
 
 def small(algorithm: str) -> RunConfig:
-    """Tiny sizes, with the algorithm's preset (SAC acts with its online actor)."""
+    """Tiny sizes, with the algorithm's own acting defaults."""
     return make_config(tiny(dict(algorithm=algorithm, batch_size=8, actor_hidden=(8,), critic_hidden=(8,))))
 
 
@@ -86,10 +86,35 @@ def test_another_algorithms_field_is_refused_naming_its_owner(algorithm):
 def test_an_env_presets_kdac_values_are_dropped_for_another_algorithm_and_kept_for_kdac():
     assert make_config({"env": "halfcheetah"}).eta == 0.5
     td3 = make_config({"env": "halfcheetah", "algorithm": "td3"})
-    assert td3.eta == RunConfig.eta and td3.act_with == "online"  # TD3's own preset applies
+    assert td3.eta == RunConfig.eta and td3.acting_actor == "online"  # TD3's own acting
     # a KDAC config switched to TD3 by hand keeps KDAC's eta: refused, not silently ignored
     with pytest.raises(ConfigError, match="eta=0.5 is invalid: it belongs to kdac"):
         dataclasses.replace(make_config({"env": "halfcheetah"}), algorithm="td3").validate()
+
+
+def traced_act(config) -> str:
+    learner = algorithms.make_learner(config, 3, 2)
+    key = jax.random.PRNGKey(0)
+    return str(jax.make_jaxpr(learner.act)(learner.init(key), jnp.zeros((4, 3)), key))
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_an_algorithms_acting_defaults_hold_however_the_config_is_made(algorithm):
+    """Flags/YAML (make_config), the dataclass itself and dataclasses.replace from another
+    algorithm's config all act as the algorithm does (KDAC: its target actor, no noise; DDPG, TD3,
+    SDPG: the online actor with N(0, 0.1); SAC, TQC: sampling), and act as the explicit settings."""
+    expected = (ALGORITHMS[algorithm].act_with, ALGORITHMS[algorithm].explore_noise)
+    assert expected == {"kdac": ("target", 0.0), "sac": ("online", 0.0),
+                        "tqc": ("online", 0.0)}.get(algorithm, ("online", 0.1))
+    made = [make_config(tiny({"algorithm": algorithm})), RunConfig(**tiny({"algorithm": algorithm})).validate(),
+            dataclasses.replace(make_config(tiny({"algorithm": "ddpg"})), algorithm=algorithm).validate()]
+    for config in made:
+        assert (config.acting_actor, config.acting_noise) == expected
+    explicit = dataclasses.replace(made[2], act_with=expected[0], explore_noise=expected[1]).validate()
+    assert traced_act(made[2]) == traced_act(explicit)
+    if algorithm not in ("sac", "tqc"):  # the check can fail: other acting traces another act
+        other = "online" if expected[0] == "target" else "target"
+        assert traced_act(made[2]) != traced_act(dataclasses.replace(explicit, act_with=other))
 
 
 def test_refused_from_a_yaml_file_and_the_command_line(tmp_path, capsys):
@@ -123,7 +148,7 @@ def test_help_for_an_algorithm_lists_its_fields_alone():
     for flag in ("--eta", "--mc_samples", "--policy_delay", "--init_alpha", "--num_critics"):
         assert flag in everything, flag
     assert "--policy_delay" in td3
-    assert "td3 preset: 'online'" in " ".join(td3.split()) and "read by td3" in " ".join(td3.split())
+    assert "for td3 'online'" in " ".join(td3.split()) and "read by td3" in " ".join(td3.split())
     for field in foreign_fields("td3"):
         assert f"--{field} " not in td3 and f"--{field}\n" not in td3, field
     # the refused flags still parse, so that the config's check can name their owner

@@ -81,13 +81,11 @@ def test_no_kdac_name_outside_the_kdac_learner():
 
 def test_the_algorithm_names_are_the_same_everywhere():
     """config.ALGORITHMS (names and traced fields) and algorithms.ALGORITHMS (the learners) name the
-    same algorithms, each baseline has its preset, and a name outside them is refused clearly."""
+    same algorithms, and a name outside them is refused clearly."""
     import pytest
 
     from kdac_jax import algorithms, config
 
     assert list(config.ALGORITHMS) == list(algorithms.ALGORITHMS)
-    for name in config.ALGORITHMS:
-        assert name == "kdac" or (config.CONFIG_DIR / "algorithms" / f"{name}.yaml").is_file(), name
     with pytest.raises(config.ConfigError, match="algorithm='redq' is invalid: must be one of kdac, ddpg"):
         config.make_config({"algorithm": "redq"})

@@ -32,14 +32,14 @@ def test_help_documents_every_flag():
     assert "Boltzmann softmax temperature" in proc.stdout  # field docstrings are the help text
     text = " ".join(proc.stdout.split())
     assert "Train KDAC or a baseline (--algorithm)" in text  # every layer of the precedence:
-    assert "the env's preset (configs/<env>.yaml" in text and "the algorithm's preset (configs/algorithms/" in text
+    assert "the env's preset (configs/<env>.yaml" in text and "take the algorithm's own values" in text
     titles = [title for title, _ in cli.HELP_GROUPS]
     positions = [proc.stdout.index(f"\n{title}:\n") for title in titles]
     assert positions == sorted(positions)  # every group, in order
     body = proc.stdout[proc.stdout.index("\noptions:\n"):]  # past the usage line
     assert body.index("\nnetworks:\n") < body.index("--num_quantiles INT") < \
         body.index("\noptimisation and replay:\n")
-    assert "--actor_lr FLOAT" in proc.stdout and "--act_with {target,online}" in proc.stdout
+    assert "--actor_lr FLOAT" in proc.stdout and "--act_with {auto,target,online}" in proc.stdout
     assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
     assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
     assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
@@ -107,8 +107,8 @@ def test_default_run_names_tell_algorithms_apart(monkeypatch, tmp_path):
     assert names == [f"{a}-point_mass-s0-20261218-000000" for a in ALGORITHMS]
 
 
-def test_help_with_an_algorithm_shows_its_preset_values():
+def test_help_with_an_algorithm_shows_what_its_acting_defaults_mean():
     text = " ".join(run_cli("--algorithm", "td3", "--help").stdout.split())
-    assert "(default 'target'; td3 preset: 'online')" in text  # act_with
-    assert "(default 0.0; td3 preset: 0.1)" in text  # explore_noise
-    assert "td3 preset" not in " ".join(run_cli("--help").stdout.split())
+    assert "(default 'auto', for td3 'online')" in text  # act_with
+    assert "(default null, for td3 0.1)" in text  # explore_noise
+    assert "(default 'auto', for kdac 'target')" in " ".join(run_cli("--help").stdout.split())

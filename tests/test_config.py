@@ -59,7 +59,7 @@ BAD = [
      "sort_kernel='cuda' is invalid: must be xla with quantile_head=monotone"),
     ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
     ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
-    ({"act_with": "both"}, "act_with='both' is invalid: must be target or online"),
+    ({"act_with": "both"}, "act_with='both' is invalid: must be auto, target or online"),
     ({"total_steps": 3_000_000_000}, "total_steps=3000000000 is invalid: must be <= 2,147,483,443"),
     ({"buffer_size": 2**31}, "buffer_size=2147483648 is invalid: must be <= 2,147,483,643"),
     ({"seed": 99999999999999999999}, "seed=99999999999999999999 is invalid: must be in"),
@@ -139,20 +139,24 @@ def test_the_demo_preset_clips_a_quantile_all_run_long():
     assert config.unclipped_from() is None and int(config.k_end * config.num_quantiles) >= 1
 
 
-def test_algorithm_presets_and_refusals():
-    """An algorithm's preset sits between the env preset and the flags; bad choices are refused
-    naming the value and what is allowed."""
+def test_an_algorithms_acting_defaults_and_refusals():
+    """An algorithm's acting defaults fill what the config leaves at auto / null, a flag wins over
+    them; bad choices are refused naming the value and what is allowed."""
     td3 = make_config({"env": "ant", "algorithm": "td3"})
-    assert (td3.act_with, td3.explore_noise, td3.eta) == ("online", 0.1, 1.0)  # env preset kept
-    assert make_config({"algorithm": "td3", "explore_noise": 0.3}).explore_noise == 0.3  # flag wins
-    assert make_config({"algorithm": "sac"}).act_with == "online"
+    assert (td3.act_with, td3.explore_noise) == ("auto", None)  # what config.yaml records
+    assert (td3.acting_actor, td3.acting_noise, td3.eta) == ("online", 0.1, 1.0)  # env preset kept
+    assert make_config({"algorithm": "td3", "explore_noise": 0.3}).acting_noise == 0.3  # flag wins
+    assert make_config({"algorithm": "td3", "explore_noise": 0}).acting_noise == 0.0
+    assert make_config({"act_with": "online"}).acting_actor == "online"
+    assert make_config({"algorithm": "sac"}).acting_actor == "online"
+    assert make_config({"algorithm": "sac", "act_with": "online"}).acting_noise == 0.0
     with pytest.raises(ConfigError, match=r"algorithm='ppo' is invalid: must be one of kdac, ddpg, "
                                           r"td3, sac, tqc"):
         make_config({"algorithm": "ppo"})
     with pytest.raises(ConfigError, match=r"explore_noise=0.1 is invalid: must be 0 for "
                                           r"algorithm=sac, which explores by sampling"):
         make_config({"algorithm": "sac", "explore_noise": 0.1})
-    with pytest.raises(ConfigError, match=r"act_with='target' is invalid: must be online for "
+    with pytest.raises(ConfigError, match=r"act_with='target' is invalid: must be online or auto for "
                                           r"algorithm=tqc"):
         make_config({"algorithm": "tqc", "act_with": "target"})
     with pytest.raises(ConfigError, match=r"sweep='eta=0.1,1' is invalid: .*algorithm=td3 takes "

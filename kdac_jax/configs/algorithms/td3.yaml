@@ -1,4 +1,0 @@
-# The paper's baselines explore with N(0, 0.1) noise on the online actor (its Table II).
-algorithm: td3
-act_with: online
-explore_noise: 0.1
