@@ -55,7 +55,7 @@ print("SHARDED-OK")
 
 def test_two_devices_match_one_device():
     tests_dir = pathlib.Path(__file__).parent
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
            "PYTHONPATH": str(tests_dir.parent)}
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=tests_dir, env=env, capture_output=True,
                           text=True, timeout=600)
