@@ -11,6 +11,8 @@ own count for the run's lowered update, `update_flops`) against this device's me
 run's one training-chunk program called with fewer steps, so pieces compile nothing more.
 """
 
+import dataclasses
+import functools
 import math
 import os
 
@@ -33,10 +35,22 @@ step of 64 updates, in the slower of two measured runs (the other: 30.5 s; docs/
 update-only scans run 1.8-2.4x that rate (the chunk adds the MJX step and the buffer's gathers)."""
 
 
+BOOKKEEPING_FIELDS = ("total_steps", "seed", "log_every", "eval_every", "eval_episodes",
+                      "checkpoint_every", "keep_checkpoints", "output_dir", "run_name")
+"""Fields the update's arithmetic does not depend on: runs that differ only in them (a resume, a
+run in a new folder) share one count (`update_flops` traces it once per process)."""
+
+
 def update_flops(config, obs_size: int, action_size: int) -> float:
     """Floating-point operations of one gradient step of the run's learner (one agent), as XLA's
     cost analysis counts them in the lowered update: traced on abstract arrays, nothing compiled or
     allocated, so every algorithm gets its estimate from its own code."""
+    defaults = {name: getattr(type(config)(), name) for name in BOOKKEEPING_FIELDS}
+    return _update_flops(dataclasses.replace(config, **defaults), obs_size, action_size)
+
+
+@functools.lru_cache(maxsize=32)
+def _update_flops(config, obs_size: int, action_size: int) -> float:
     learner = algorithms.make_learner(config, obs_size, action_size)
     state = jax.eval_shape(learner.init, initial_key(config.member_configs()[0]))
     rows = lambda *shape: jax.ShapeDtypeStruct((config.batch_size, *shape), np.float32)

@@ -112,6 +112,10 @@ KILL_FLAGS = cli_flags(total_steps=6000, episode_length=20, actor_hidden=(16,), 
                        buffer_size=2000, checkpoint_every=200)
 
 
+KILLS = 4
+"""Each kill costs a start of train.py (its imports, traces and cached programs: about 4 s)."""
+
+
 def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
     """SIGKILL at random moments (checkpoints are saved every chunk, so many kills land mid-save),
     resume after each; the final state and logs equal a run that was never interrupted."""
@@ -123,7 +127,7 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
     run_dir, metrics = tmp_path / "k", tmp_path / "k" / "metrics.jsonl"
     records = lambda: len(metrics.read_text().splitlines()) if metrics.exists() else 0
     kills = 0
-    while kills < 6:
+    while kills < KILLS:
         args = ["--resume", str(run_dir)] if run_dir.exists() else [
             *KILL_FLAGS, "--output_dir", str(tmp_path), "--run_name", "k"]
         proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args],
@@ -137,7 +141,7 @@ def test_random_sigkills_then_resume_equal_uninterrupted_run(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.communicate()
         kills += 1
-    assert kills == 6, "the run finished before six kills; make it longer"
+    assert kills == KILLS, f"the run finished before {KILLS} kills; make it longer"
     proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr

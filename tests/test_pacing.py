@@ -57,6 +57,19 @@ def test_every_algorithms_estimate_is_its_own_lowered_update(algorithm):
         assert larger > 1.3 * flops, field
 
 
+def test_runs_that_differ_only_in_bookkeeping_share_one_count():
+    """A resume or a run in another folder does not trace the update again; a size change does."""
+    pacing._update_flops.cache_clear()
+    config = tiny_config()
+    other = dataclasses.replace(config, run_name="other", output_dir="elsewhere", total_steps=8000,
+                                seed=3, log_every=400)
+    assert pacing.update_flops(config, 2, 2) == pacing.update_flops(other, 2, 2)
+    assert pacing._update_flops.cache_info().misses == 1
+    assert pacing.update_flops(dataclasses.replace(config, batch_size=64), 2, 2) == pytest.approx(
+        2 * pacing.update_flops(config, 2, 2), rel=0.05)
+    assert pacing._update_flops.cache_info().misses == 2
+
+
 def test_a_paper_sized_cpu_run_is_estimated_slow_and_cut_into_pieces(monkeypatch):
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     config = make_config({"env": "ant", "num_envs": 64})
