@@ -10,6 +10,7 @@ import pathlib
 import re
 import shutil
 import sys
+import time
 import warnings
 
 import jax
@@ -132,12 +133,20 @@ class Checkpointer:
             self._manager.close()
 
 
-def remove_incomplete(run_dir) -> None:
+def remove_incomplete(run_dir, patience_s: float = 5.0) -> None:
     """Removes the temporary folders of checkpoints whose save failed (Orbax names them
     `<step>.orbax-checkpoint-tmp-*` and renames one only once it is complete), so a full disk
-    gets their space back; complete checkpoints are never touched."""
-    for tmp in checkpoint_dir(run_dir).glob("*.orbax-checkpoint-tmp*"):
-        shutil.rmtree(tmp, ignore_errors=True)
+    gets their space back; complete checkpoints are never touched. A failed save's file writes
+    (TensorStore's own threads) can still land in such a folder while it is removed: it is
+    removed again until it stays gone, for at most `patience_s` seconds."""
+    deadline = time.monotonic() + patience_s
+    while True:
+        left = list(checkpoint_dir(run_dir).glob("*.orbax-checkpoint-tmp*"))
+        for tmp in left:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if not left or time.monotonic() > deadline:
+            return
+        time.sleep(0.05)
 
 
 def latest_step(run_dir) -> int | None:

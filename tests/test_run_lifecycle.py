@@ -257,9 +257,11 @@ def test_a_real_full_disk_or_file_size_limit_is_one_line_and_a_truthful_run_dir(
                         keep_checkpoints=50), "--run_name", "d"]
     with small_filesystem(tmp_path / "disk", size="1m" if limit == "full_disk" else "64m") as disk:
         command = [sys.executable, str(ROOT / "train.py"), *flags, "--output_dir", str(disk)]
+        env = dict(os.environ)
         if limit == "file_size":  # KiB: config, log and events fit; a checkpoint's buffer does not
             command = ["bash", "-c", 'ulimit -f 40 && exec "$@"', "bash", *command]
-        proc = subprocess.run(command, capture_output=True, text=True, timeout=300)
+            env["JAX_ENABLE_COMPILATION_CACHE"] = "false"  # it would cut the suite's cache files short
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
         assert proc.returncode == 2, proc.stderr[-3000:]
         assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
         errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
