@@ -9,6 +9,7 @@ import tempfile
 import warnings
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 SUITE_CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
@@ -50,6 +51,15 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
     # the long tests first (longest-first scheduling; measured no faster or slower on 2 workers)
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+@pytest.fixture(autouse=True)
+def _trainers_of_this_test_only():
+    """`make_train` shares one Trainer between runs of a process whose configs differ only in their
+    folder; a test's monkeypatched devices or envs must not reach the next test through it."""
+    yield
+    if "kdac_jax.trainer" in sys.modules:
+        sys.modules["kdac_jax.trainer"]._shared_mjx_train.cache_clear()
 
 
 def pytest_unconfigure(config):

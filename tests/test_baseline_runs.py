@@ -14,7 +14,6 @@ from kdac_jax.trainer import initial_key, make_train
 from test_trainer import random_policy_return
 
 BASELINES = tuple(name for name in ALGORITHMS if name != "kdac")  # every registered baseline
-POINT_MASS_STEPS = {"sdpg": 12_000}  # SDPG's generator learns point_mass later (about 8k steps)
 CARTPOLE = tuple(name for name in BASELINES if name != "sdpg")  # SDPG reached 55 of cartpole at 24k steps, not yet the margin
 TIMING_KEYS = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
 LEARNING = dict(num_envs=8, warmup_steps=1000, batch_size=64, actor_hidden=(64, 64),
@@ -40,11 +39,11 @@ def test_learns_point_mass_with_two_seeds_and_resumes_exactly(algorithm, tmp_pat
             runner.train(config, run_dir, resume=True, progress=False)
         return config, run_dir
 
-    steps = POINT_MASS_STEPS.get(algorithm, 7000)
+    steps = 7000  # SDPG too: its two seeds scored 45.8 and 45.9 at 5k steps
     config, full = run("full", steps)
     records = read_metrics(full)
     random_return = random_policy_return(config)
-    # both seeds learn (KDAC's test asks the same margin at 12k steps; trained policies score
+    # both seeds learn (KDAC's test asks the same margin at 8k steps; trained policies score
     # about 45 of at most 50)
     for seed in (0, 1):
         assert records[-1][f"eval/episode_return/seed_{seed}"] > random_return + 20.0, records[-1]

@@ -21,18 +21,19 @@ def random_policy_return(config, episodes=64):
 
 
 def test_learns_point_mass_far_above_random_policy():
-    config = tiny_config(num_envs=8, total_steps=12_000, warmup_steps=1000, batch_size=64,
+    # it scores about 42 from 5k steps on (46.5 at 8k; uniform random actions about 8)
+    config = tiny_config(num_envs=8, total_steps=8000, warmup_steps=1000, batch_size=64,
                          actor_hidden=(64, 64), critic_hidden=(64, 64), num_quantiles=16,
-                         mc_samples=8, log_every=1000, buffer_size=12_000, eval_episodes=16)
+                         mc_samples=8, log_every=1000, buffer_size=8000, eval_episodes=16)
     traces = TraceCounter()
     trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
     assert int(carry.env_steps) == 1000 and int(carry.buffer.size) == 1000
     assert int(carry.train_state.grad_steps) == 0
-    for _ in range(11):
+    for _ in range(7):
         carry, metrics = trainer.train_chunk(carry)
-    assert int(metrics["env_steps"]) == 12_000
-    assert int(carry.train_state.grad_steps) == 11 * config.chunk_env_steps * config.updates_per_env_step
+    assert int(metrics["env_steps"]) == 8000
+    assert int(carry.train_state.grad_steps) == 7 * config.chunk_env_steps * config.updates_per_env_step
     result = trainer.evaluate(carry, jax.random.PRNGKey(9))
     random_return = random_policy_return(config)
     # the trained policy scores about 45 of at most 50; uniform random actions about 8
@@ -59,6 +60,15 @@ def test_learns_to_balance_cartpole_where_falling_ends_the_episode():
     assert 15.0 < random_return < 45.0, random_return
     assert float(result["eval/episode_return"]) > random_return + 50.0, (result, random_return)
     assert float(metrics["training/action_saturation"]) < 1.0
+
+
+def test_runs_that_differ_only_in_their_folder_share_one_trainer(tmp_path):
+    """A resume or an evaluation of a run in the same process traces its functions once."""
+    config = tiny_config()
+    shared = make_train(config)
+    assert make_train(dataclasses.replace(config, output_dir=str(tmp_path), run_name="other")) is shared
+    assert make_train(dataclasses.replace(config, seed=1)) is not shared  # another run's values
+    assert make_train(config, TraceCounter()) is not shared  # a caller's own on_trace: its own
 
 
 def test_chunk_metrics_and_k_schedule():
