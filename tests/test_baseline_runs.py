@@ -14,7 +14,10 @@ from kdac_jax.trainer import initial_key, make_train
 from test_trainer import random_policy_return
 
 BASELINES = tuple(name for name in ALGORITHMS if name != "kdac")  # every registered baseline
-CARTPOLE = tuple(name for name in BASELINES if name != "sdpg")  # SDPG reached 55 of cartpole at 24k steps, not yet the margin
+CARTPOLE_SETTINGS = {"sdpg": dict(critic_layer_norm=True)}
+"""SDPG's actor saturates the wrong way on cartpole at these sizes with a plain critic (9.1 at 4k to
+24k steps, also with 32 samples, actor_lr 1e-4, noise 0.3 or seed 1); with a layer-normalised
+critic it scored 106.9, 200.0 and 68.2 at 12k on seeds 0, 1 and 2 (this test runs seed 0)."""
 TIMING_KEYS = ("training/sps", "training/updates_per_s", "training/compile_s", "wall_s")
 LEARNING = dict(num_envs=8, warmup_steps=1000, batch_size=64, actor_hidden=(64, 64),
                 critic_hidden=(64, 64), num_quantiles=8, update_ratio=0.5, log_every=1000,
@@ -70,10 +73,10 @@ def test_learns_point_mass_with_two_seeds_and_resumes_exactly(algorithm, tmp_pat
         records[-1]["eval/episode_return/seed_1"], rel=1e-5)
 
 
-@pytest.mark.parametrize("algorithm", CARTPOLE)
+@pytest.mark.parametrize("algorithm", BASELINES)
 def test_learns_to_balance_cartpole(algorithm):
     config = learning_config(algorithm, env="cartpole", total_steps=12_000, buffer_size=12_000,
-                             episode_length=200)
+                             episode_length=200, **CARTPOLE_SETTINGS.get(algorithm, {}))
     trainer = make_train(config)
     carry = trainer.warmup(trainer.init(initial_key(config)))
     lengths = config.chunk_lengths(int(carry.env_steps))
