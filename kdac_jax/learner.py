@@ -142,6 +142,15 @@ def adam_step(optimizer, grads, opt_state, params):
     return optax.apply_updates(params, updates), opt_state
 
 
+def gradient_step(loss_fn, optimizer, params, opt_state, *args):
+    """One optimiser step down `loss_fn(params, *args) -> (loss, aux)`:
+    (loss, aux, new params, new optimiser state), all at the params before the step."""
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args)
+    with jax.named_scope("adam"):  # profiles label it (bench/profile_update.py)
+        params, opt_state = adam_step(optimizer, grads, opt_state, params)
+    return loss, aux, params, opt_state
+
+
 def polyak(config, params, target_params):
     """theta- <- xi theta + (1 - xi) theta-, xi = `target_smoothing`."""
     return optax.incremental_update(params, target_params, config.target_smoothing)

@@ -17,8 +17,8 @@ from kdac_jax import losses
 from kdac_jax.config import setting_label
 from kdac_jax.kernels import cuda_sort, fused_target
 from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
-                              actor_critic_finite_parts, adam_step,
-                              deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)
+                              actor_critic_finite_parts, deterministic_act,
+                              deterministic_policy, gradient_step, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -189,19 +189,14 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
         agents of a sweep differ in them)."""
         # the named scopes label the compiled ops for profiles (bench/profile_update.py)
         with jax.named_scope("critic_update"):
-            (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-                state.critic_params, state.target_actor_params, state.target_critic_params, batch,
-                key, num_clipped, eta)
-            with jax.named_scope("adam"):
-                critic_params, critic_opt_state = adam_step(critic_opt, c_grads,
-                                                            state.critic_opt_state, state.critic_params)
+            c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
+                critic_loss, critic_opt, state.critic_params, state.critic_opt_state,
+                state.target_actor_params, state.target_critic_params, batch, key, num_clipped, eta)
 
         with jax.named_scope("actor_update"):
-            (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-                state.actor_params, critic_params, batch.obs, num_clipped)
-            with jax.named_scope("adam"):
-                actor_params, actor_opt_state = adam_step(actor_opt, a_grads,
-                                                          state.actor_opt_state, state.actor_params)
+            a_loss, a_aux, actor_params, actor_opt_state = gradient_step(
+                actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params,
+                batch.obs, num_clipped)
 
         with jax.named_scope("target_update"):
             state = state.replace(

@@ -23,7 +23,7 @@ import optax
 from flax import struct
 
 from kdac_jax.learner import (Learner, Policy, Step, action_saturation, adam_step,
-                              polyak)
+                              gradient_step, polyak)
 from kdac_jax.networks import CriticEnsemble, GaussianActor, sample_squashed
 from kdac_jax.replay_buffer import Transition
 
@@ -114,15 +114,13 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
 
     def update(state: SoftState, batch: Transition, key, step: Step, hparams):
         critic_key, actor_key = jax.random.split(key)
-        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state, batch, critic_key)
-        critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
-                                                    state.critic_params)
+        c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
+            critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch,
+            critic_key)
         alpha = jnp.exp(state.log_alpha)
-        (a_loss, (log_prob, action)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params, critic_params, alpha, batch.obs, actor_key)
-        actor_params, actor_opt_state = adam_step(actor_opt, a_grads, state.actor_opt_state,
-                                                  state.actor_params)
+        a_loss, (log_prob, action), actor_params, actor_opt_state = gradient_step(
+            actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params, alpha,
+            batch.obs, actor_key)
         alpha_grad = jax.grad(temperature_loss)(state.log_alpha, log_prob, target_entropy)
         log_alpha, alpha_opt_state = adam_step(alpha_opt, alpha_grad, state.alpha_opt_state,
                                                state.log_alpha)

@@ -24,8 +24,8 @@ import optax
 
 from kdac_jax import losses
 from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
-                              actor_critic_finite_parts, adam_step, deterministic_act,
-                              deterministic_policy, init_actor_critic, polyak, Step)
+                              actor_critic_finite_parts, deterministic_act,
+                              deterministic_policy, gradient_step, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -84,14 +84,12 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
 
     def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
         critic_key, actor_key = jax.random.split(key)
-        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state, batch, critic_key)
-        critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
-                                                    state.critic_params)
-        (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params, critic_params, batch.obs, actor_key)
-        actor_params, actor_opt_state = adam_step(actor_opt, a_grads, state.actor_opt_state,
-                                                  state.actor_params)
+        c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
+            critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch,
+            critic_key)
+        a_loss, a_aux, actor_params, actor_opt_state = gradient_step(
+            actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params,
+            batch.obs, actor_key)
         state = state.replace(
             actor_params=actor_params, actor_opt_state=actor_opt_state,
             critic_params=critic_params, critic_opt_state=critic_opt_state,

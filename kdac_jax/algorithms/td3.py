@@ -19,7 +19,8 @@ import optax
 
 from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, adam_step,
-                              deterministic_act, deterministic_policy, init_actor_critic, polyak, Step)
+                              deterministic_act, deterministic_policy, gradient_step,
+                              init_actor_critic, polyak, Step)
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.replay_buffer import Transition
 
@@ -71,10 +72,8 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         return -jnp.mean(q), {"action_saturation": action_saturation(action)}
 
     def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
-        (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state, batch, key)
-        critic_params, critic_opt_state = adam_step(critic_opt, c_grads, state.critic_opt_state,
-                                                    state.critic_params)
+        c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
+            critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch, key)
         state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state)
         # the actor's loss is logged every step; its gradient is taken only on the delayed steps
         a_loss, a_aux = actor_loss(state.actor_params, critic_params, batch.obs)
