@@ -60,6 +60,8 @@ BAD = [
     ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
     ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
     ({"act_with": "both"}, "act_with='both' is invalid: must be auto, target or online"),
+    ({"explore_noise": "some"}, "explore_noise='some' has the wrong type: expected float or null"),
+    ({"explore_noise": -0.1}, r"explore_noise=-0.1 is invalid: must be >= 0 \(or null: the algorithm's\)"),
     ({"total_steps": 3_000_000_000}, "total_steps=3000000000 is invalid: must be <= 2,147,483,443"),
     ({"buffer_size": 2**31}, "buffer_size=2147483648 is invalid: must be <= 2,147,483,643"),
     ({"seed": 99999999999999999999}, "seed=99999999999999999999 is invalid: must be in"),
