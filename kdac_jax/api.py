@@ -176,6 +176,8 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
             if summary.is_file():
                 return json.loads(summary.read_text())
         return runner.train(config, run_dir, resume=True, progress=progress, on_record=progress_fn)
+    if run_dir is not None:
+        _refuse_two_folders(config or {})
     if isinstance(config, config_lib.RunConfig):
         config = config.validate()  # a RunConfig(...) built by hand has not been checked yet
     else:
@@ -185,6 +187,22 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
         config = dataclasses.replace(config, output_dir=str(run_dir.parent), run_name=run_dir.name)
     run_dir = start_run(config)
     return runner.train(config, run_dir, progress=progress, on_record=progress_fn)
+
+
+def _refuse_two_folders(config) -> None:
+    """`train(config, run_dir=...)` with a config that names its own folder (a dict that gives
+    output_dir or run_name, a RunConfig whose are not the defaults): two places for one run,
+    refused as a resume refuses them."""
+    folder = ("output_dir", "run_name")
+    if isinstance(config, dict):
+        named = {name: config[name] for name in folder if name in config}
+    else:
+        named = {name: getattr(config, name) for name in folder
+                 if getattr(config, name) != config_lib.RunConfig.__dataclass_fields__[name].default}
+    if named:
+        shown = " and ".join(f"{name}={value!r}" for name, value in named.items())
+        raise config_lib.ConfigError(f"{shown} cannot be combined with run_dir: run_dir "
+                                     "names the run's folder; give one or the other")
 
 
 def _check_train_arguments(config, run_dir, progress_fn) -> None:
@@ -211,11 +229,9 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     if not isinstance(run_dir, (str, os.PathLike)):
         raise config_lib.ConfigError(f"run_dir={run_dir!r} is invalid: must be a path (str or "
                                      "pathlib.Path)")
-    if step is not None and (not isinstance(step, int) or isinstance(step, bool)):
-        raise config_lib.ConfigError(f"step={step!r} is invalid: must be an int or None")
-    if not isinstance(seed_index, int) or isinstance(seed_index, bool):
-        raise config_lib.ConfigError(f"seed_index={seed_index!r} is invalid: must be an int "
-                                     "(the agent's index among the run's seeds)")
+    step = config_lib.int_argument("step", step, "a checkpoint's env step (an int)", optional=True)
+    seed_index = config_lib.int_argument("seed_index", seed_index,
+                                         "an int (the agent's index among the run's seeds)")
     from kdac_jax import checkpoint
     from kdac_jax import run_dir as run_dir_lib
 

@@ -5,6 +5,7 @@ mid-save leaves nothing that `latest_step` would pick up; the previous checkpoin
 """
 
 import contextlib
+import importlib.metadata
 import logging
 import pathlib
 import re
@@ -21,10 +22,29 @@ from absl import logging as absl_logging
 from kdac_jax import config as config_lib
 
 STATE_FIELDS = config_lib.state_fields()  # what the saved state means: a resume keeps them
+STATE_FORMAT = 2
+"""The layout of the saved training carry, written beside each checkpoint (its `format` item) with
+the package's version. Raise it with any change to what the carry holds, and remake the test
+fixture of a current run (tests/test_saved_format.py says how): a run of another format is refused
+on resume by name. Checkpoints without the item were written by kdac-jax 0.1.0 (format 1)."""
+CHECKPOINT_ENTRIES = {"_CHECKPOINT_METADATA", "commit_success.txt", "config", "state", "format"}
+"""What a checkpoint folder of this package holds: Orbax's metadata and commit marker, and the
+items this module saves."""
+
+
+def package_version() -> str:
+    try:
+        return importlib.metadata.version("kdac-jax")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown"
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, unreadable or does not fit the requested config."""
+
+
+class OtherFormatError(CheckpointError):
+    """The checkpoint is intact but holds the carry of another kdac-jax version (`STATE_FORMAT`)."""
 
 
 def checkpoint_dir(run_dir) -> pathlib.Path:
@@ -32,12 +52,13 @@ def checkpoint_dir(run_dir) -> pathlib.Path:
 
 
 @contextlib.contextmanager
-def _quiet(level=absl_logging.ERROR):
-    """Orbax without its chatter: absl lines under `level` ("Given directory is read only" for a
-    reader, "read_only=True, setting save_interval_steps=0") and its UserWarning that it reads
-    each array's sharding from the file. What goes wrong still raises."""
+def _quiet():
+    """Orbax without its log lines and its UserWarning that it reads each array's sharding from the
+    file: its chatter ("Given directory is read only" for a reader), and its ERROR lines, which
+    either repeat what it raises (this module raises it again as one line with the step) or report
+    what it works around (an unreadable _CHECKPOINT_METADATA, which a restore does not need)."""
     before = absl_logging.get_verbosity()
-    absl_logging.set_verbosity(min(before, level))  # absl's verbosity: lower is quieter
+    absl_logging.set_verbosity(min(before, absl_logging.FATAL))  # absl's verbosity: lower is quieter
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
@@ -70,9 +91,9 @@ def _drop_closed_loop_reports() -> None:
     logging.getLogger("asyncio").addFilter(orbax_task)
 
 
-def _manager(run_dir, keep: int | None = None, read_only: bool = True) -> ocp.CheckpointManager:
+def _manager(run_dir, read_only: bool = True) -> ocp.CheckpointManager:
     with _quiet():
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only,
+        options = ocp.CheckpointManagerOptions(max_to_keep=None, create=not read_only,
                                                enable_async_checkpointing=False, read_only=read_only,
                                                cleanup_tmp_directories=not read_only)
         return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options)
@@ -114,22 +135,33 @@ class Checkpointer:
     """Saves the training carry (and config) every time `save` is called; keeps the newest few."""
 
     def __init__(self, run_dir, config):
-        self.config = config
+        self.config, self._run_dir = config, run_dir
         _drop_closed_loop_reports()
-        self._manager = _manager(run_dir, keep=config.keep_checkpoints, read_only=False)
+        self._manager = _manager(run_dir, read_only=False)
 
     def save(self, carry) -> int:
         step = int(np.max(carry.env_steps))  # the same for every seed
         tree = _saved_tree(carry, self.config.checkpoint_buffer)
-        with _quiet(absl_logging.FATAL):  # a failed save raises; Orbax's own error lines would repeat it
+        with _quiet():  # a failed save raises; Orbax's own error lines would repeat it
             self._manager.save(step, args=ocp.args.Composite(
                 state=ocp.args.StandardSave(tree),
-                config=ocp.args.JsonSave(config_lib.to_dict(self.config))), force=True)
+                config=ocp.args.JsonSave(config_lib.to_dict(self.config)),
+                format=ocp.args.JsonSave({"state_format": STATE_FORMAT,
+                                          "kdac_jax": package_version()})), force=True)
             self._manager.wait_until_finished()
+        self._remove_oldest()
         return step
 
+    def _remove_oldest(self) -> None:
+        """Keeps the newest `keep_checkpoints` of this package's checkpoints; removes only the older
+        ones of those, never a folder in checkpoints/ that it did not write (Orbax's own clean-up
+        would take any folder named by a number for a step of its own)."""
+        for step in own_steps(self._run_dir)[:-self.config.keep_checkpoints]:
+            with _quiet():
+                self._manager.delete(step)
+
     def close(self):
-        with _quiet(absl_logging.FATAL):  # after a failed save, Orbax's error lines would repeat it
+        with _quiet():  # after a failed save, Orbax's error lines would repeat it
             self._manager.close()
 
 
@@ -149,11 +181,38 @@ def remove_incomplete(run_dir, patience_s: float = 5.0) -> None:
         time.sleep(0.05)
 
 
+def _written_here(folder: pathlib.Path) -> bool:
+    """True for a folder that holds only what a checkpoint of this package holds (damaged or not)."""
+    try:
+        names = {p.name for p in folder.iterdir()}
+    except OSError:
+        return False
+    return bool(names) and names <= CHECKPOINT_ENTRIES
+
+
+def own_steps(run_dir) -> list[int]:
+    """The steps of the checkpoints in checkpoints/ that this package wrote, oldest first."""
+    where = checkpoint_dir(run_dir)
+    if not where.is_dir():
+        return []
+    return sorted(int(p.name) for p in where.iterdir()
+                  if p.name.isdigit() and p.is_dir() and _written_here(p))
+
+
+def foreign_steps(run_dir) -> list[str]:
+    """Folders in checkpoints/ that Orbax would take for checkpoints (their names are numbers) but
+    that hold something else (a user's files, another run): a run refuses to train beside them."""
+    where = checkpoint_dir(run_dir)
+    if not where.is_dir():
+        return []
+    return sorted((p.name for p in where.iterdir()
+                   if p.name.isdigit() and p.is_dir() and not _written_here(p)), key=int)
+
+
 def latest_step(run_dir) -> int | None:
-    if not checkpoint_dir(run_dir).is_dir():
-        return None
-    with _opened(run_dir) as manager:
-        return manager.latest_step()
+    """The newest checkpoint's step (None where there is none)."""
+    steps = own_steps(run_dir)
+    return steps[-1] if steps else None
 
 
 def load_config(run_dir, step: int | None = None) -> config_lib.RunConfig:
@@ -162,9 +221,59 @@ def load_config(run_dir, step: int | None = None) -> config_lib.RunConfig:
     try:
         with _opened(run_dir) as manager:
             saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        return config_lib.from_saved(saved["config"])
     except Exception as err:  # orbax raises many types for unreadable files
         raise CheckpointError(f"checkpoint {step} in {run_dir} is unreadable: {_reason(err)}") from None
-    return config_lib.from_saved(saved["config"])
+
+
+def newest_config(run_dir) -> tuple[config_lib.RunConfig, int]:
+    """The config saved with the newest checkpoint whose config reads, and its step: a damaged
+    newest checkpoint leaves the run to the one before it (as `restore_newest` does)."""
+    reasons = []
+    for step in reversed(own_steps(run_dir)):
+        try:
+            return load_config(run_dir, step), step
+        except CheckpointError as err:
+            reasons.append(str(err))
+    raise CheckpointError("no checkpoint's config can be read: " + "; ".join(reasons))
+
+
+def saved_format(run_dir, step: int) -> dict:
+    """The `format` item of a checkpoint: {"state_format": n, "kdac_jax": version} (format 1 for a
+    checkpoint of kdac-jax 0.1.0, which wrote none)."""
+    if not (checkpoint_dir(run_dir) / str(step) / "format").exists():
+        return {"state_format": 1, "kdac_jax": "0.1.0"}
+    with _opened(run_dir) as manager:
+        return manager.restore(step, args=ocp.args.Composite(format=ocp.args.JsonRestore()))["format"]
+
+
+def _names(path) -> tuple:
+    """A pytree key path as plain names: a dataclass field and a dict key of that name agree."""
+    return tuple(str(getattr(key, "name", getattr(key, "key", getattr(key, "idx", key)))) for key in path)
+
+
+def _raise_if_other_format(run_dir, step: int, tree) -> None:
+    """OtherFormatError where the checkpoint's saved tree has other fields than `tree` (the carry
+    this version saves): a run of another version, which a resume cannot continue."""
+    try:
+        with ocp.StandardCheckpointer() as reader, _quiet():
+            saved = reader.metadata(checkpoint_dir(run_dir) / str(step) / "state").item_metadata.tree
+        written = saved_format(run_dir, step)
+    except Exception:  # unreadable metadata: damage, which the caller reports
+        return
+    have = {_names(path) for path, _ in jax.tree_util.tree_flatten_with_path(saved)[0]}
+    want = {_names(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    if have == want:
+        return
+    differ = sorted(".".join(p) for p in have ^ want)
+    raise OtherFormatError(
+        f"checkpoint {step} in {run_dir} holds the training state of kdac-jax {written['kdac_jax']} "
+        f"(saved-state format {written['state_format']}), which this kdac-jax "
+        f"{package_version()} (format {STATE_FORMAT}) cannot continue: the saved fields differ "
+        f"({', '.join(differ[:3])}{', ...' if len(differ) > 3 else ''}). The run is intact: "
+        "evaluate it (python -m kdac_jax.evaluate RUN_DIR), load its policy "
+        "(kdac_jax.load_policy(RUN_DIR)) and plot it (python -m kdac_jax.plots --group "
+        "NAME=RUN_DIR) as before; to train further, start a new run")
 
 
 def check_compatible(saved: config_lib.RunConfig, requested: config_lib.RunConfig) -> None:
@@ -189,22 +298,23 @@ def restore(run_dir, template_carry, config, step: int | None = None):
             restored = manager.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract)))["state"]
     except Exception as err:
+        _raise_if_other_format(run_dir, step, tree)
         raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {_reason(err)}") from None
     return _fill_from_template(restored, template_carry)
 
 
 def restore_newest(run_dir, template_carry, config):
-    """Restores the newest checkpoint that restores; returns (carry, step, skipped), where
-    `skipped` lists (step, reason) of the newer ones that could not be restored. CheckpointError
-    when none can."""
+    """Restores the newest checkpoint whose state and config both read; returns (carry, step,
+    skipped), where `skipped` lists (step, reason) of the newer ones that could not be restored.
+    CheckpointError when none can; OtherFormatError at once for a run of another version."""
     require_step(run_dir, None)
-    with _opened(run_dir) as manager:
-        steps = sorted(manager.all_steps(), reverse=True)
     skipped = []
-    for step in steps:
+    for step in reversed(own_steps(run_dir)):
         try:
-            with _quiet(absl_logging.FATAL):  # Orbax logs each failure as ERROR lines; the reason is kept here
-                return restore(run_dir, template_carry, config, step), step, skipped
+            load_config(run_dir, step)
+            return restore(run_dir, template_carry, config, step), step, skipped
+        except OtherFormatError:
+            raise
         except CheckpointError as err:
             skipped.append((step, str(err)))
     raise CheckpointError("no checkpoint can be restored: " + "; ".join(reason for _, reason in skipped))
@@ -260,7 +370,18 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0, setting: 
         "train_state"]["actor_params"]
     if config.num_members > 1:
         params = jax.tree.map(lambda x: x[agent], params)
-    return jax.jit(lambda obs: policy.apply(params, obs)), config
+    act = jax.jit(lambda obs: policy.apply(params, obs))
+
+    def checked_policy(obs):
+        """Actions [..., action_size] for observations [..., obs_size] of the run's env."""
+        shape = np.shape(obs)
+        if not shape or shape[-1] != obs_size:
+            raise ValueError(f"observations of shape {shape} are invalid for this policy: {config.env}'s "
+                             f"observations have {obs_size} values (shape [..., {obs_size}], e.g. "
+                             f"[{obs_size}] for one, [batch, {obs_size}] for several)")
+        return act(obs)
+
+    return checked_policy, config
 
 
 def _agent_index(config, seed_index: int, setting: str | None) -> int:

@@ -455,6 +455,49 @@ class RunConfig:
         whole, tail = divmod(left - rest, self.chunk_env_steps)
         return [rest] * bool(rest) + [self.chunk_env_steps] * whole + [tail] * bool(tail)
 
+    def record_steps(self) -> typing.Iterator[int]:
+        """The env steps at which a run from the start writes its log records: each chunk's end."""
+        step = self.warmup_env_steps * self.num_envs
+        for length in self.chunk_lengths(step):
+            step += length * self.num_envs
+            yield step
+
+    def steps_crossing(self, every: int, count: int) -> list[int]:
+        """The env steps of the first `count` records that reach a multiple of `every` they had not
+        reached: where an evaluation or a checkpoint "every `every` env steps" happens (and at the
+        end of the run, always)."""
+        before, at = self.warmup_env_steps * self.num_envs, []
+        for step in self.record_steps():
+            if len(at) == count:
+                break
+            if step // every > before // every:
+                at.append(step)
+            before = step
+        return at
+
+    def rounding_notes(self) -> list[str]:
+        """What the run rounds of its step counts and intervals: total_steps (to whole vectorised
+        steps of num_envs env steps) on a line of its own, then one line for the rest (warmup_steps
+        and log_every to whole vectorised steps, eval_every and checkpoint_every to log records)."""
+        whole = f"whole vectorised steps of num_envs={self.num_envs}"
+        notes, rounded = [], []
+        if self.end_env_steps != self.total_steps:
+            notes.append(f"total_steps={self.total_steps:,} runs as {self.end_env_steps:,} env steps ({whole})")
+        if self.warmup_env_steps * self.num_envs != self.warmup_steps:
+            rounded.append(f"warmup_steps={self.warmup_steps:,} runs as {self.warmup_env_steps * self.num_envs:,}")
+        if self.chunk_env_steps * self.num_envs != self.log_every:
+            rounded.append(f"log_every={self.log_every:,} logs every {self.chunk_env_steps * self.num_envs:,}")
+        for name in ("eval_every", "checkpoint_every"):
+            every = getattr(self, name)
+            at = self.steps_crossing(every, 3)
+            if at != list(range(every, every * len(at) + 1, every)):
+                more = ", ..." if len(at) == 3 else " and the end"
+                rounded.append(f"{name}={every:,} acts at {', '.join(f'{step:,}' for step in at)}{more}")
+        if rounded:
+            notes.append(f"env steps rounded to {whole} and to log records (an evaluation or "
+                         f"checkpoint comes at the first record past each multiple): {'; '.join(rounded)}")
+        return notes
+
     @property
     def time_limit(self) -> int:
         """The episodes' time limit: episode_length, or where it is None the env's own
@@ -464,7 +507,15 @@ class RunConfig:
         return (registered_time_limit(self.env) if self.host_env else None) or DEFAULT_TIME_LIMIT
 
     def validate(self) -> "RunConfig":
-        """Raises ConfigError naming the first bad field and its allowed range; returns self."""
+        """Raises ConfigError naming the first bad field and its allowed range; returns the config,
+        with each value as its field's type where that conversion is exact, as `from_dict` (and so
+        make_config, YAML and the CLI) converts it: a list for a tuple, a numpy scalar, 1e6 for an
+        int, an int for a float. `RunConfig(actor_hidden=[64, 64])` is the config of (64, 64)."""
+        converted = {f.name: _coerce(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)}
+        changed = {name: value for name, value in converted.items() if value is not getattr(self, name)
+                   and (type(value) is not type(getattr(self, name)) or value != getattr(self, name))}
+        if changed:
+            return dataclasses.replace(self, **changed).validate()
         _check_types(self)
 
         def need(ok, field, allowed):
@@ -716,15 +767,29 @@ def parse_value(name: str, text: str):
     return _coerce(name, value)
 
 
+def _plain(value):
+    """A numpy scalar as its Python value (np.int64(4) -> 4); anything else as it is."""
+    return value.item() if type(value).__module__ == "numpy" and getattr(value, "shape", None) == () else value
+
+
+def int_argument(name: str, value, meaning: str, optional: bool = False) -> int | None:
+    """An API function's integer argument, taken as a config field takes an int (a Python or numpy
+    integer, or an integral float such as 1e3); ConfigError naming it and `meaning` otherwise."""
+    value = _plain(value)
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if (value is None and optional) or (isinstance(value, int) and not isinstance(value, bool)):
+        return value
+    raise ConfigError(f"{name}={value!r} is invalid: must be {meaning}{' or None' if optional else ''}")
+
+
 def _coerce(name: str, value):
     """`value` as field `name`'s type where that is exact, as the CLI and YAML give it: a numpy
     scalar as its Python value, an integral float for an int (1e6), a list for a tuple of ints."""
     hint = typing.get_type_hints(RunConfig)[name]
-    if type(value).__module__ == "numpy" and getattr(value, "shape", None) == ():
-        value = value.item()
+    value = _plain(value)
     if isinstance(value, (list, tuple)):
-        value = [v.item() if type(v).__module__ == "numpy" and getattr(v, "shape", None) == () else v
-                 for v in value]
+        value = [_plain(v) for v in value]
         value = [int(v) if isinstance(v, float) and v.is_integer() else v for v in value]
     if hint in (float, float | None) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)

@@ -17,6 +17,8 @@ import pathlib
 import sys
 import warnings
 
+from kdac_jax.files import atomic_path, write_atomic
+
 GL_LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}
 """Headless MuJoCo backends and their libraries, the preferred first."""
 
@@ -78,6 +80,11 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     from kdac_jax.agent import TrainingCarry, eval_key, initial_key, with_hyperparams
     from kdac_jax.trainer import make_train
 
+    episodes = config_lib.int_argument("episodes", episodes, "a positive int", optional=True)
+    if episodes is not None and episodes < 1:
+        raise config_lib.ConfigError(f"episodes={episodes} is invalid: must be a positive int or None")
+    step = config_lib.int_argument("step", step, "a checkpoint's env step (an int)", optional=True)
+    seed = config_lib.int_argument("seed", seed, "an int", optional=True)
     source, setting = _run_of(run_dir)
     saved = checkpoint.load_config(source, step)
     step = checkpoint.require_step(source, step)
@@ -239,7 +246,8 @@ def video_writer_missing(path) -> str | None:
 def save_video(frames: list, path, fps: int = 20) -> pathlib.Path:
     """Writes `frames` as a GIF that loops for ever (each frame 1000 / fps ms, rounded by the GIF
     format to 10 ms) or an MP4 (needs imageio-ffmpeg too). Written to a temporary file beside
-    `path`, then renamed onto it: a crash mid-write leaves an earlier file at `path` whole."""
+    `path`, then renamed onto it (`files.atomic_path`): a crash mid-write leaves an earlier file at
+    `path` whole."""
     why = video_writer_missing(path)
     if why:
         raise ValueError(why)
@@ -249,15 +257,11 @@ def save_video(frames: list, path, fps: int = 20) -> pathlib.Path:
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
-    try:
+    with atomic_path(path) as partial:
         if path.suffix.lower() == ".gif":  # the pillow plugin takes milliseconds; loop 0: for ever
             iio.imwrite(partial, np.stack(frames), duration=1000.0 / fps, loop=0)
         else:
             imageio.mimsave(partial, frames, fps=fps)
-        os.replace(partial, path)
-    finally:
-        partial.unlink(missing_ok=True)
     return path
 
 
@@ -330,7 +334,7 @@ def main(argv=None) -> int:
         return 2
     print(report(scores))
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(strict_json(scores), indent=2, allow_nan=False))
+        write_atomic(args.json, json.dumps(strict_json(scores), indent=2, allow_nan=False))
     if args.video:
         if gl_note:
             print(f"note: {gl_note}", file=sys.stderr)

@@ -19,6 +19,7 @@ import yaml
 
 import numpy as np
 
+from kdac_jax.files import atomic_path
 from kdac_jax.metrics_log import read_metrics
 
 
@@ -115,7 +116,8 @@ def _save(fig, path, caption: str = "") -> pathlib.Path:
     fig.tight_layout(rect=(0, 0.03 + 0.035 * len(lines) if lines else 0, 1, 1))
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as partial:  # an earlier figure stays whole until the new one is
+        fig.savefig(partial, dpi=110)
     plt.close(fig)
     return path
 

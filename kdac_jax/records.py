@@ -7,7 +7,8 @@ import numpy as np
 
 from kdac_jax import config as config_lib
 from kdac_jax.metrics_log import MetricsLog
-from kdac_jax.run_dir import setting_dirs, summarize, write_atomic, write_setting_dirs, write_summary
+from kdac_jax.files import write_atomic
+from kdac_jax.run_dir import setting_dirs, summarize, write_setting_dirs, write_summary
 
 
 def _over_seeds(metrics: dict, num_seeds: int) -> dict:

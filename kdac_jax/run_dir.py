@@ -23,6 +23,7 @@ import yaml
 
 from kdac_jax import checkpoint
 from kdac_jax import config as config_lib
+from kdac_jax.files import is_partial, write_atomic
 from kdac_jax.metrics_log import read_metrics
 
 LOCK_FILE = ".lock"
@@ -30,21 +31,13 @@ SETTING_FILE = "setting.json"  # marks sweep/<setting>/ as part of a sweep's run
 _held: dict[str, object] = {}  # run dirs this process owns -> their open lock files
 _created: set[str] = set()  # run dirs this process made (the only ones its clean-up may remove)
 RUN_FILES = {"config.yaml", "metrics.jsonl", "tb", "checkpoints", LOCK_FILE, "summary.json",
-             "unrestorable_checkpoints", "sweep", "config.yaml.tmp", "metrics.jsonl.tmp"}
-"""What a run dir of this package holds; a folder with anything else is not one."""
+             "unrestorable_checkpoints", "sweep"}
+"""What a run dir of this package holds (and the temporary files of `files.atomic_path` that a kill
+left); a folder with anything else is not one."""
 
 
 class RunDirError(RuntimeError):
     """The output directory cannot hold this run, or another process owns it."""
-
-
-def write_atomic(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def claim(run_dir) -> None:
@@ -90,14 +83,51 @@ def _lock_owner(lock) -> int | None:
     return pid if kind != fcntl.F_UNLCK and pid > 0 else None
 
 
+def is_run(folder) -> bool:
+    """True for a run directory of this package (or a sweep's setting folder): its config.yaml
+    beside its lock file, log, checkpoints or summary. A folder holding only a config.yaml (one
+    written for --config) is not one."""
+    folder = pathlib.Path(folder)
+    return (folder / "config.yaml").is_file() and any(
+        (folder / name).exists() for name in ("metrics.jsonl", "checkpoints", LOCK_FILE,
+                                              "summary.json", SETTING_FILE))
+
+
 def run_holding(path) -> pathlib.Path | None:
     """The run directory (or a sweep's setting folder) that the file `path` would lie in, if any."""
-    for folder in pathlib.Path(os.path.realpath(path)).parents:
-        if (folder / "config.yaml").is_file() and any(
-                (folder / name).exists() for name in ("metrics.jsonl", "checkpoints", LOCK_FILE,
-                                                      "summary.json", SETTING_FILE)):
-            return folder
-    return None
+    return next((folder for folder in pathlib.Path(os.path.realpath(path)).parents if is_run(folder)), None)
+
+
+def _refuse_inside_a_run(run_dir: pathlib.Path, what: str) -> None:
+    """A run may not lie in another run's folder at any depth (its checkpoints/, sweep/, tb/...),
+    where that run's own clean-up or a resume of it could remove or rewrite it."""
+    holder = run_holding(run_dir)
+    if holder is not None:
+        inside = pathlib.Path(os.path.realpath(run_dir)).relative_to(holder)
+        raise RunDirError(f"{what} {str(run_dir)!r} lies inside the run directory {str(holder)!r} "
+                          f"(as {str(inside)!r}), where that run's own files and clean-up could remove "
+                          "it; nothing was changed: put runs outside one another (another "
+                          "--output_dir)")
+
+
+def _refuse_foreign_checkpoints(run_dir: pathlib.Path, what: str) -> None:
+    """checkpoints/ may hold only this package's checkpoints: Orbax takes any folder there named
+    by a number for one of its steps (reads it as the newest, could remove it as the oldest)."""
+    foreign = checkpoint.foreign_steps(run_dir)
+    if foreign:
+        shown = ", ".join(f"checkpoints/{name}" for name in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise RunDirError(f"{what} {str(run_dir)!r}: {shown} is not a checkpoint of this package "
+                          "(it holds other files), where the run would take it for one; nothing was "
+                          "changed: move it out of checkpoints/, then try again")
+
+
+def _not_a_run(run_dir: pathlib.Path, entries: list[str]) -> RunDirError:
+    """The refusal of a folder that holds files which are not a run (the user's own)."""
+    foreign = [name for name in entries if name not in RUN_FILES and not is_partial(name)] or entries
+    shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+    return RunDirError(f"output directory {str(run_dir)!r} exists and holds files that are not a "
+                       f"run ({shown}); nothing was changed: pick another --run_name / "
+                       "--output_dir, or empty it")
 
 
 def replaces_run_file(path) -> str | None:
@@ -142,17 +172,16 @@ def new_run_dir(config) -> pathlib.Path:
     except OSError as err:  # e.g. a name too long for the file system
         raise cannot(err) from None
     part_of_sweep(run_dir)
+    _refuse_inside_a_run(run_dir, "output directory")
     if holds_run:
-        raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; "
-                          "resume it with --resume, or pick another --run_name / --output_dir")
-    foreign = [name for name in entries if name not in RUN_FILES]
+        raise RunDirError(f"output directory {str(run_dir)!r} already holds a run; continue it with: "
+                          f"{resume_command(run_dir)}, or pick another --run_name / --output_dir")
+    foreign = [name for name in entries if name not in RUN_FILES and not is_partial(name)]
     # a stopped attempt of this package's has its config.yaml and its lock file; a folder without
     # both (a user's own config.yaml, say) is the user's, never taken over
     if foreign or (entries and not {"config.yaml", LOCK_FILE} <= set(entries)):
-        shown = ", ".join(foreign[:5] or entries[:5]) + (", ..." if len(foreign or entries) > 5 else "")
-        raise RunDirError(f"output directory {str(run_dir)!r} exists and holds files that are not a "
-                          f"run ({shown}); nothing was changed: pick another --run_name / "
-                          "--output_dir, or empty it")
+        raise _not_a_run(run_dir, entries)
+    _refuse_foreign_checkpoints(run_dir, "output directory")
     if run_dir.exists() and not run_dir.is_dir():
         raise RunDirError(f"output directory {str(run_dir)!r} is a file, not a folder; pick another "
                           "--run_name / --output_dir")
@@ -226,6 +255,10 @@ def resume_config(run_dir, overrides: dict) -> config_lib.RunConfig:
     if moved:  # the CLI's flags and the API's fields alike
         raise config_lib.ConfigError(f"{' and '.join(moved)} cannot be combined with --resume: "
                                      "a resumed run stays in its run directory")
+    if not is_run(run_dir):  # a user's folder with its own config.yaml: refused as a start refuses it
+        raise _not_a_run(run_dir, sorted(p.name for p in run_dir.iterdir()))
+    _refuse_inside_a_run(run_dir, "--resume")
+    _refuse_foreign_checkpoints(run_dir, "--resume")
     # the run's own files and each sweep setting's: a file where a folder belongs, or the reverse
     settings = [p for p in (run_dir / "sweep").glob("*") if (p / SETTING_FILE).is_file()]
     for folder in (run_dir, *sorted(settings)):
@@ -239,8 +272,8 @@ def resume_config(run_dir, overrides: dict) -> config_lib.RunConfig:
     if checkpoint.latest_step(run_dir) is None:  # killed before its first checkpoint: start afresh
         _refuse_logs_without_checkpoint(run_dir)
         saved = config_lib.from_saved(config_lib.load_yaml(run_dir / "config.yaml", allow_empty=False))
-    else:
-        saved = checkpoint.load_config(run_dir)
+    else:  # the newest checkpoint whose config reads: a damaged one is moved aside by the restore
+        saved, _ = checkpoint.newest_config(run_dir)
     if overrides.get("algorithm", saved.algorithm) != saved.algorithm:  # before the config is built:
         # the saved values of the run's own algorithm would be blamed as the other's foreign fields
         raise config_lib.ConfigError(
@@ -274,6 +307,8 @@ def _refuse_logs_without_checkpoint(run_dir: pathlib.Path) -> None:
     where = checkpoint.checkpoint_dir(run_dir)
     if not ended and (not logged or where.is_dir()):  # never trained, or stopped before a checkpoint
         return
+    if where.is_dir() and ended and _never_saved(run_dir):  # ended (failed) before its first save
+        return
     why = ("checkpoints/ is missing" if not where.exists() else
            "checkpoints is not a folder" if not where.is_dir() else
            "checkpoints/ holds no complete checkpoint, yet summary.json says the run ended")
@@ -281,6 +316,16 @@ def _refuse_logs_without_checkpoint(run_dir: pathlib.Path) -> None:
     raise RunDirError(f"--resume {str(run_dir)!r}: its log holds {len(logged)} records{reach} but "
                       f"there is no checkpoint to resume from ({why}); nothing was changed: restore "
                       "checkpoints/, or start a new run with another --run_name")
+
+
+def _never_saved(run_dir: pathlib.Path) -> bool:
+    """True where summary.json says the run ended with no checkpoint saved (its `checkpoint_env_steps`
+    is null): it has nothing to restore, so a resume trains it again from env step 0."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and "checkpoint_env_steps" in summary and summary["checkpoint_env_steps"] is None
 
 
 def remove_if_never_ran(run_dir) -> None:

@@ -7,6 +7,7 @@ a resumed run repeats exactly what an uninterrupted one does.
 import concurrent.futures
 import contextlib
 import dataclasses
+import itertools
 import json
 import os
 import pathlib
@@ -24,11 +25,11 @@ from kdac_jax import algorithms, checkpoint, pacing
 from kdac_jax import config as config_lib
 from kdac_jax.envs import LOCAL_ENVS, make_vector_env
 from kdac_jax.evaluation import make_action_baseline
+from kdac_jax.files import write_atomic
 from kdac_jax.metrics_log import MetricsLog, WandbLog, incomplete_tail, read_metrics
 from kdac_jax.records import SettingLogs, by_setting
 from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_command,
-                              resume_config, summarize, write_atomic, write_setting_dirs,
-                              write_summary)
+                              resume_config, summarize, write_setting_dirs, write_summary)
 from kdac_jax.trainer import abstract_like, eval_key, initial_key, make_train
 
 __all__ = ["NonFiniteError", "RunDirError", "Stopped", "finished_at", "final_line", "new_run_dir",
@@ -69,6 +70,12 @@ def _keep_resumed_log(run_dir, step: int) -> list[dict]:
              f"{step:,}: the records in between are missing from the log, and wall_s / compile_s "
              f"from here on count only the segments it holds")
     return kept
+
+
+def _free_name(folder: pathlib.Path, name: str) -> pathlib.Path:
+    """`folder/name`, or `folder/name-2`, `-3`... where that is taken (a step damaged twice)."""
+    names = (folder / (name if n == 1 else f"{name}-{n}") for n in itertools.count(1))
+    return next(path for path in names if not path.exists())
 
 
 def _crossed(before: int, after: int, every: int) -> bool:
@@ -143,9 +150,9 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
         if resume:  # nothing in run_dir changes unless the restore succeeds
             carry, step, skipped = checkpoint.restore_newest(run_dir, carry, config)
             for bad, reason in skipped:  # kept, out of the way of the steps this run saves again
-                moved = run_dir / "unrestorable_checkpoints" / str(bad)
+                moved = _free_name(run_dir / "unrestorable_checkpoints", str(bad))
                 moved.parent.mkdir(exist_ok=True)
-                os.replace(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
+                os.rename(checkpoint.checkpoint_dir(run_dir) / str(bad), moved)
                 _say(f"warning: {reason}; moved it to {moved}, resuming from checkpoint {step}")
             earlier = _keep_resumed_log(run_dir, int(np.max(carry.env_steps)))
             _say(f"resuming from the checkpoint at env step {step:,} of {config.end_env_steps:,}")
@@ -249,7 +256,8 @@ class _Sinks:
         finished = env_steps >= self.config.end_env_steps
         summary = summarize(self.run_dir, records, env_steps, finished, ended)
         summary["segment_compile_s"] = self.segment_compile_s  # this segment's; compile_s is the run's
-        if not finished and checkpoint.latest_step(self.run_dir) is not None:
+        summary["checkpoint_env_steps"] = checkpoint.latest_step(self.run_dir)  # null: none saved
+        if not finished:  # with no checkpoint, a resume trains again from env step 0
             summary["resume_command"] = resume_command(self.run_dir)
         if records:
             if self.settings is not None:
@@ -391,11 +399,10 @@ def _try_summary(sinks, records, env_steps, ended: str) -> None:
 
 
 def _warn_about(config) -> None:
-    """What a user should know before a run starts: rounded step counts, bfloat16 products that
+    """What a user should know before a run starts: rounded step counts and intervals, bfloat16 products that
     gain nothing on the CPU, the learner's own warnings (KDAC: a K of 0 by rounding)."""
-    if config.end_env_steps != config.total_steps:
-        _say(f"total_steps={config.total_steps:,} runs as {config.end_env_steps:,} env steps "
-             f"(whole vectorised steps of num_envs={config.num_envs})")
+    for line in config.rounding_notes():
+        _say(line)
     if config.matmul_dtype != "float32" and jax.default_backend() == "cpu":
         _say(f"matmul_dtype={config.matmul_dtype} on the CPU: the rounded operands are widened to "
              "float32 for each product (the same values), so it runs no faster than float32")

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 import kdac_jax
-from kdac_jax import checkpoint
+from kdac_jax import checkpoint, evaluate
 from kdac_jax.config import ConfigError, RunConfig
 from kdac_jax.metrics_log import read_metrics
 
 from conftest import TINY
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+FIXTURE = ROOT / "tests" / "fixtures" / f"run_format{checkpoint.STATE_FORMAT}"  # a finished point_mass run
 
 SMALL = {**TINY, "total_steps": 1000, "actor_hidden": (16,), "critic_hidden": (16,),
          "num_quantiles": 4, "mc_samples": 2, "update_ratio": 0.25, "eval_every": 400}
@@ -150,3 +151,86 @@ def test_an_api_resume_cannot_move_the_run(tmp_path):
                                               "run stays in its run directory"):
             kdac_jax.train({field: str(tmp_path / "elsewhere")}, run_dir=run_dir, resume=True)
     assert (run_dir / "config.yaml").read_bytes() == before and not (tmp_path / "elsewhere").exists()
+
+
+@pytest.mark.parametrize("config", [
+    {**SMALL, "output_dir": "elsewhere"}, {**SMALL, "run_name": "other"},
+    {**SMALL, "output_dir": "runs"},  # given, though it is the default
+    RunConfig(**{**SMALL, "run_name": "other"})])
+def test_a_config_naming_its_folder_cannot_be_given_with_run_dir(tmp_path, monkeypatch, config):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError, match=r"(output_dir|run_name)=.* cannot be combined with run_dir"):
+        kdac_jax.train(config, run_dir=tmp_path / "run", progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+VALUE_KINDS = {"a list for a tuple": ("actor_hidden", [16, 16], (16, 16)),
+               "a numpy int": ("num_envs", np.int64(4), 4),
+               "a numpy float": ("eta", np.float32(0.5), 0.5),
+               "an integral float for an int": ("total_steps", 1e6, 1_000_000),
+               "an int for a float": ("eta", 1, 1.0),
+               "a numpy bool": ("checkpoint_buffer", np.bool_(False), False)}
+REFUSED_KINDS = {"'' for a number": ("total_steps", ""), "a bool for an int": ("num_envs", True),
+                 "a fraction for an int": ("num_envs", 4.5), "a text number": ("eta", "0.5")}
+
+
+@pytest.mark.parametrize("kind", VALUE_KINDS)
+def test_each_kind_of_value_is_taken_alike_on_every_path(tmp_path, kind):
+    """make_config, RunConfig(...).validate(), a YAML config file and the CLI's parser give the
+    same typed value (RunConfig(...) refused lists and numpy scalars that make_config took)."""
+    from kdac_jax import cli
+    from kdac_jax import config as config_lib
+
+    name, value, expected = VALUE_KINDS[kind]
+    yaml_file = tmp_path / "c.yaml"
+    yaml_file.write_text(f"{name}: {json.dumps(_plain(value))}\n")
+    flag = json.dumps(_plain(value))
+    got = {"make_config": kdac_jax.make_config({name: value}),
+           "RunConfig": RunConfig(**{name: value}).validate(),
+           "yaml": config_lib.make_config({}, str(yaml_file)),
+           "cli": config_lib.make_config(cli.parse_overrides(cli.build_parser().parse_args([f"--{name}", flag])))}
+    for path, config in got.items():
+        assert getattr(config, name) == expected and type(getattr(config, name)) is type(expected), path
+
+
+@pytest.mark.parametrize("kind", REFUSED_KINDS)
+def test_each_kind_of_bad_value_is_refused_alike_on_every_path(kind):
+    name, value = REFUSED_KINDS[kind]
+    for build in (lambda: kdac_jax.make_config({name: value}), lambda: RunConfig(**{name: value}).validate()):
+        with pytest.raises(ConfigError, match=f"{name}={value!r} has the wrong type"):
+            build()
+
+
+def _plain(value):
+    return value.item() if isinstance(value, np.generic) else value
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda run: kdac_jax.load_policy(run, step=""), "step='' is invalid: must be a checkpoint's env step"),
+    (lambda run: kdac_jax.load_policy(run, seed_index=True), "seed_index=True is invalid: must be an int"),
+    (lambda run: evaluate.score(run, episodes=0), "episodes=0 is invalid"),
+    (lambda run: evaluate.score(run, episodes=""), "episodes='' is invalid"),
+    (lambda run: evaluate.score(run, seed=0.5), "seed=0.5 is invalid"),
+])
+def test_api_functions_refuse_what_a_config_field_refuses(call, message):
+    with pytest.raises(ConfigError) as err:
+        call(FIXTURE)
+    assert message in str(err.value)
+
+
+def test_api_functions_take_numpy_integers_as_config_fields_do():
+    policy, _ = kdac_jax.load_policy(FIXTURE, step=np.int64(400), seed_index=np.int32(0))
+    scores = evaluate.score(FIXTURE, episodes=np.int64(1), step=np.int64(400), seed=np.int64(3))
+    assert scores["env_steps"] == 400 and scores["episodes"] == 1
+
+
+def test_a_policy_given_observations_of_the_wrong_width_says_the_width_it_takes():
+    from kdac_jax.envs import env_sizes
+
+    policy, config = kdac_jax.load_policy(FIXTURE)
+    obs_size, action_size = env_sizes(config)
+    assert np.asarray(policy(np.zeros(obs_size, np.float32))).shape == (action_size,)
+    for shape in [(obs_size + 2,), (3, obs_size - 1), ()]:
+        with pytest.raises(ValueError, match=rf"observations of shape \(.*\) are invalid for this "
+                                             rf"policy: point_mass's observations have {obs_size} values"):
+            policy(np.zeros(shape, np.float32))

@@ -5,7 +5,7 @@ import ast
 import pathlib
 
 PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
-ORDER = ["config", "kernels", "kernels.cuda_ffi", "kernels.cuda_sort", "kernels.fused_target",
+ORDER = ["files", "config", "kernels", "kernels.cuda_ffi", "kernels.cuda_sort", "kernels.fused_target",
          "kernels.pallas_target", "losses",
          "networks", "replay_buffer", "host_envs", "envs", "learner", "algorithms.kdac",
          "algorithms.td3", "algorithms.sac", "algorithms.tqc", "algorithms.sdpg", "algorithms",

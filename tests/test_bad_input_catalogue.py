@@ -79,9 +79,11 @@ def write_bytes(path: pathlib.Path, data: bytes) -> pathlib.Path:
 
 
 def saved_config(folder: pathlib.Path, data: bytes) -> pathlib.Path:
-    """A run dir (killed before its first checkpoint) whose config.yaml holds `data`."""
+    """A run dir (killed before its first checkpoint: its config.yaml and lock file) whose
+    config.yaml holds `data`."""
     (folder / "odd").mkdir()
     write_bytes(folder / "odd" / "config.yaml", data)
+    (folder / "odd" / ".lock").touch()
     return folder / "odd"
 
 
@@ -214,9 +216,12 @@ CASES = [
     ("resume_missing_dir", lambda d: ["--resume", str(d / "no_such_run")], "no run there"),
     ("resume_dir_without_config", lambda d: (d.joinpath("empty").mkdir(), ["--resume", str(d / "empty")])[-1],
      "no run there (config.yaml missing)"),
-    ("resume_with_bad_saved_config",
-     lambda d: (d.joinpath("odd").mkdir(), write(d / "odd" / "config.yaml", "etaa: 1\n"),
-                ["--resume", str(d / "odd")])[-1], "has unknown keys ['etaa']"),
+    ("resume_with_bad_saved_config", lambda d: ["--resume", str(saved_config(d, b"etaa: 1\n"))],
+     "has unknown keys ['etaa']"),
+    ("resume_a_users_folder_with_a_config_file",
+     lambda d: (d.joinpath("mine").mkdir(), write(d / "mine" / "config.yaml", "eta: 1\n"),
+                write(d / "mine" / "notes.txt", "x"), ["--resume", str(d / "mine")])[-1],
+     "exists and holds files that are not a run (notes.txt); nothing was changed"),
     ("resume_with_config_file", lambda d: ["--resume", str(d / "run"), "--config", "x.yaml"],
      "--config cannot be combined with --resume"),
     ("resume_incompatible", lambda d: ["--resume", str(d / "run"), "--num_quantiles", "8"],

@@ -79,6 +79,29 @@ def test_each_agent_of_a_sweep_is_the_single_run_of_its_settings():
     assert not np.allclose(kernels[0], kernels[1])  # same seed, another eta: another agent
 
 
+def test_a_sweeps_agent_and_its_single_run_differ_only_by_the_rounding_of_batched_products():
+    """What docs/USAGE.md says: bit-identical up to the first gradient step (parameters, env
+    states, the warmup's buffer), then apart by float32 rounding (~1e-8 of the largest weight after
+    one env step), since the vmapped agents' products are batched matrix products summed in
+    another order; training then carries the difference on."""
+    config = tiny_config(sweep=SWEEP)
+    trainer = make_train(config)
+    carry = trainer.warmup(trainer.init(initial_key(config)))
+    agent = 2
+    alone = config.member_configs()[agent]
+    single = make_train(alone)
+    one = single.warmup(single.init(initial_key(alone)))
+    flat = lambda tree, pick: np.concatenate([np.ravel(pick(x)) for x in jax.tree.leaves(tree)])
+    for part in ("train_state", "buffer", "env_state"):
+        np.testing.assert_array_equal(flat(getattr(carry, part), lambda x: x[agent]),
+                                      flat(getattr(one, part), lambda x: x))
+    carry, _ = trainer.train_chunk(carry, 1)  # one env step: updates_per_env_step gradient steps
+    one, _ = single.train_chunk(one, 1)
+    batched = flat(carry.train_state.critic_params, lambda x: x[agent])
+    unbatched = flat(one.train_state.critic_params, lambda x: x)
+    assert np.max(np.abs(batched - unbatched)) <= 1e-6 * np.max(np.abs(unbatched))
+
+
 def _sweep_config(tmp_path, name, **overrides):
     return tiny_config(sweep="k_start/k_end=0.25/0.125,0/0", num_seeds=2, total_steps=1400,
                        output_dir=str(tmp_path), run_name=name, checkpoint_every=600, **overrides)
