@@ -22,11 +22,12 @@ from absl import logging as absl_logging
 from kdac_jax import config as config_lib
 
 STATE_FIELDS = config_lib.state_fields()  # what the saved state means: a resume keeps them
-STATE_FORMAT = 2
+STATE_FORMAT = 1
 """The layout of the saved training carry, written beside each checkpoint (its `format` item) with
 the package's version. Raise it with any change to what the carry holds, and remake the test
-fixture of a current run (tests/test_saved_format.py says how): a run of another format is refused
-on resume by name. Checkpoints without the item were written by kdac-jax 0.1.0 (format 1)."""
+fixture of a current run (tests/test_saved_format.py says how): a run of another layout is refused
+on resume by name. Checkpoints without the item were written by kdac-jax 0.1.0 before it recorded
+one; those of its last layout (this one) resume, older ones are refused by name."""
 CHECKPOINT_ENTRIES = {"_CHECKPOINT_METADATA", "commit_success.txt", "config", "state", "format"}
 """What a checkpoint folder of this package holds: Orbax's metadata and commit marker, and the
 items this module saves."""
@@ -239,10 +240,10 @@ def newest_config(run_dir) -> tuple[config_lib.RunConfig, int]:
 
 
 def saved_format(run_dir, step: int) -> dict:
-    """The `format` item of a checkpoint: {"state_format": n, "kdac_jax": version} (format 1 for a
-    checkpoint of kdac-jax 0.1.0, which wrote none)."""
+    """The `format` item of a checkpoint: {"state_format": n, "kdac_jax": version}, with format
+    None for a checkpoint of kdac-jax 0.1.0 from before it recorded one."""
     if not (checkpoint_dir(run_dir) / str(step) / "format").exists():
-        return {"state_format": 1, "kdac_jax": "0.1.0"}
+        return {"state_format": None, "kdac_jax": "0.1.0 or earlier"}
     with _opened(run_dir) as manager:
         return manager.restore(step, args=ocp.args.Composite(format=ocp.args.JsonRestore()))["format"]
 
@@ -266,10 +267,11 @@ def _raise_if_other_format(run_dir, step: int, tree) -> None:
     if have == want:
         return
     differ = sorted(".".join(p) for p in have ^ want)
+    layout = "unrecorded" if written["state_format"] is None else written["state_format"]
     raise OtherFormatError(
         f"checkpoint {step} in {run_dir} holds the training state of kdac-jax {written['kdac_jax']} "
-        f"(saved-state format {written['state_format']}), which this kdac-jax "
-        f"{package_version()} (format {STATE_FORMAT}) cannot continue: the saved fields differ "
+        f"(saved-state format {layout}), which this kdac-jax {package_version()} (format "
+        f"{STATE_FORMAT}) cannot continue: the saved fields differ "
         f"({', '.join(differ[:3])}{', ...' if len(differ) > 3 else ''}). The run is intact: "
         "evaluate it (python -m kdac_jax.evaluate RUN_DIR), load its policy "
         "(kdac_jax.load_policy(RUN_DIR)) and plot it (python -m kdac_jax.plots --group "

@@ -20,6 +20,7 @@ from kdac_jax import checkpoint, cli
 
 HERE = pathlib.Path(__file__).resolve().parent
 FIXTURE = HERE / "fixtures" / f"run_format{checkpoint.STATE_FORMAT}"
+UNRECORDED = HERE / "fixtures" / "run_ee3a940"
 SIZES = dict(env="point_mass", num_envs=4, episode_length=20, actor_hidden=(8,), critic_hidden=(8,),
              num_quantiles=4, mc_samples=2, batch_size=8, warmup_steps=40, buffer_size=200,
              update_ratio=0.25, log_every=200, eval_every=200, eval_episodes=2, total_steps=400,
@@ -66,7 +67,7 @@ def older_run(tmp_path, monkeypatch) -> pathlib.Path:
 
     with monkeypatch.context() as patch:
         patch.setattr(checkpoint, "_saved_tree", with_a_retired_field)
-        patch.setattr(checkpoint, "STATE_FORMAT", 1)
+        patch.setattr(checkpoint, "STATE_FORMAT", 0)
         patch.setattr(checkpoint, "package_version", lambda: "0.0.9")
         kdac_jax.train(SIZES, run_dir=tmp_path / "old", progress=False)
     return tmp_path / "old"
@@ -77,7 +78,7 @@ def test_a_run_of_an_older_format_is_refused_by_name_and_changes_nothing(older_r
     with pytest.raises(checkpoint.OtherFormatError) as refused:
         kdac_jax.train({"total_steps": 800}, run_dir=older_run, resume=True, progress=False)
     message = str(refused.value)
-    assert "holds the training state of kdac-jax 0.0.9 (saved-state format 1)" in message
+    assert "holds the training state of kdac-jax 0.0.9 (saved-state format 0)" in message
     assert f"(format {checkpoint.STATE_FORMAT}) cannot continue" in message
     assert "retired_field" in message and "python -m kdac_jax.evaluate" in message
     assert "\n" not in message and hashes(older_run) == before
@@ -100,10 +101,15 @@ def test_a_run_of_an_older_format_can_still_be_evaluated_and_loaded(older_run):
     assert np.asarray(policy(np.zeros((1, obs_size), np.float32))).shape == (1, action_size)
 
 
-def test_a_checkpoint_without_a_format_record_is_of_format_1(current_run):
-    shutil.rmtree(current_run / "checkpoints" / "400" / "format")
-    assert checkpoint.saved_format(current_run, 400) == {"state_format": 1, "kdac_jax": "0.1.0"}
-    assert json.loads((current_run / "summary.json").read_text())["finished"]
+def test_a_run_from_before_the_format_record_resumes_where_its_layout_is_this_one(tmp_path):
+    """A run of kdac-jax 0.1.0 at ee3a940 (committed as it was written, by
+    `python train.py` with SIZES there): no format item, this layout, so it resumes."""
+    run = tmp_path / "run"
+    shutil.copytree(UNRECORDED, run)
+    assert checkpoint.saved_format(run, 400) == {"state_format": None, "kdac_jax": "0.1.0 or earlier"}
+    summary = kdac_jax.train({"total_steps": 800}, run_dir=run, resume=True, progress=False)
+    assert summary["finished"] and checkpoint.saved_format(run, 800)["state_format"] == checkpoint.STATE_FORMAT
+    assert json.loads((run / "summary.json").read_text())["env_steps"] == 800
 
 
 if __name__ == "__main__":
