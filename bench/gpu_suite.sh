@@ -24,7 +24,7 @@ train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
   cp "$dir/metrics.jsonl" "$out/$name.metrics.jsonl" 2>/dev/null; cp "$dir/summary.json" "$out/$name.summary.json" 2>/dev/null; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
 # lease: the default chunk, Brax SAC beside it, each speed option, then the update-only variants
-sections=${sections//lease/kdac_64 pallas_64 pallas_bf16_64 pallas_tests sac_64 bf16_64 monotone_64 update}
+sections=${sections//lease/kdac_64 pallas_64 pallas_bf16_64 pallas_tests flat_64 sac_64 bf16_64 monotone_64 update}
 for s in $sections; do
   case $s in
     env) run env 240 env_throughput.py --envs ant,halfcheetah,walker2d --num_envs 64,1024,4096 --steps 200 ;;
@@ -47,6 +47,7 @@ for s in $sections; do
     pallas_64) run pallas_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas ;;  # the target pass as one Pallas kernel
     pallas_bf16_64) run pallas_bf16_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas target_dtype=bfloat16 ;;
     pallas_tests) echo "== pallas_tests"; (cd .. && timeout 120 python -m pytest -q -p no:cacheprovider tests/test_pallas_target.py -k compiled_kernel_equals_xla_on_the_gpu 2>&1 | tail -n 30 | tee "$out/pallas_tests.log") ;;  # the kernel compiled by Triton, against XLA
+    flat_64) run flat_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set flat_optimizer=true ;;  # Adam and Polyak over one flat buffer per network
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;
     sac_64) run sac_64 280 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --sac_epoch_vec_steps 50 --algos brax_sac ;;
     env_walker) run env_walker 100 env_throughput.py --envs walker2d --num_envs 64,1024,4096 --steps 200 ;;

@@ -213,6 +213,12 @@ class RunConfig:
     float32 for each product, so it gains nothing there). Parameters, activations and losses stay
     float32, so a resume may switch it."""
 
+    flat_optimizer: bool = _state(False)
+    """Adam's moments and the Polyak averages of each network over one flat buffer of all its
+    parameters (`optax.flatten`), not one per parameter array: fewer, larger kernels on a GPU (an
+    option for speed; not in the paper). The same elementwise steps, equal up to float32 rounding
+    (XLA fuses them otherwise); the saved optimiser state is laid out otherwise, so a resume keeps it."""
+
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
     critic_lr: float = 3e-4

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from kdac_jax.networks import Actor
 
@@ -151,9 +152,22 @@ def gradient_step(loss_fn, optimizer, params, opt_state, *args):
     return loss, aux, params, opt_state
 
 
+def adam(config, learning_rate: float) -> optax.GradientTransformation:
+    """Adam at `learning_rate`: over each parameter array, or with `flat_optimizer` over one flat
+    buffer of all of a network's parameters (`optax.flatten`): its moments are one vector, and one
+    elementwise kernel updates every parameter. Adam is elementwise: the values are the same up to
+    float32 rounding (XLA fuses the same operations otherwise)."""
+    optimizer = optax.adam(learning_rate)
+    return optax.flatten(optimizer) if config.flat_optimizer else optimizer
+
+
 def polyak(config, params, target_params):
-    """theta- <- xi theta + (1 - xi) theta-, xi = `target_smoothing`."""
-    return optax.incremental_update(params, target_params, config.target_smoothing)
+    """theta- <- xi theta + (1 - xi) theta-, xi = `target_smoothing`; with `flat_optimizer`, over
+    the network's parameters as one flat vector (the same elementwise update)."""
+    if not config.flat_optimizer:
+        return optax.incremental_update(params, target_params, config.target_smoothing)
+    flat, unravel = ravel_pytree(params)
+    return unravel(optax.incremental_update(flat, ravel_pytree(target_params)[0], config.target_smoothing))
 
 
 def action_saturation(action) -> jax.Array:

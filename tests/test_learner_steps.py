@@ -6,6 +6,8 @@ The first Adam step of a parameter is -lr g / (|g| + eps) (its moments are g and
 correction): its sign is the sign of -g. So the sign of an actor parameter's change after a fresh
 optimiser's first step says which gradient the learner took, whatever its logged loss says."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,3 +120,46 @@ def test_each_optimiser_state_is_carried_from_step_to_step(name):
         assert counts and all(c == moved[f] for c in counts), (f, counts, moved[f])
         assert moved[f] >= steps // 2  # every step, or every policy_delay-th
     assert int(state.grad_steps) == steps
+
+
+def _params(state) -> dict:
+    return {f: getattr(state, f) for f in vars(state) if f.endswith("_params") or f == "log_alpha"}
+
+
+@pytest.mark.parametrize("name", ALGORITHMS)
+def test_flat_optimizer_buffers_take_the_same_steps(name):
+    """flat_optimizer: each Adam state's moments are one vector of all the network's parameters,
+    and the parameters, targets and temperature after t updates are those of per-array Adam up to
+    float32 rounding (XLA fuses the same elementwise ops otherwise: a last-bit difference)."""
+    per_array = _config(name)
+    flat = dataclasses.replace(per_array, flat_optimizer=True).validate()
+    states = {}
+    for config in (per_array, flat):
+        learner = algorithms.make_learner(config, OBS, ACT)
+        state, update = learner.init(jax.random.PRNGKey(0)), jax.jit(learner.update)
+        for t in range(4):
+            batch = random_transitions(jax.random.PRNGKey(10 + t), BATCH, OBS, ACT)
+            state, _ = update(state, batch, jax.random.PRNGKey(100 + t),
+                              Step.at(config.warmup_steps + t, t), member_hyperparams(config))
+        states[config.flat_optimizer] = state
+    same = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8)
+    jax.tree.map(same, _params(states[True]), _params(states[False]))
+    for field in (f for f in vars(states[True]) if f.endswith("_opt_state")):
+        adam_states = [s for s in jax.tree.leaves(getattr(states[True], field), is_leaf=lambda x: isinstance(
+            x, optax.ScaleByAdamState)) if isinstance(s, optax.ScaleByAdamState)]
+        assert adam_states and all(np.ndim(s.mu) == 1 for s in adam_states), field
+        per = [s for s in jax.tree.leaves(getattr(states[False], field), is_leaf=lambda x: isinstance(
+            x, optax.ScaleByAdamState)) if isinstance(s, optax.ScaleByAdamState)]
+        same(adam_states[0].mu, _flat(per[0].mu))
+
+
+def test_the_fused_trainer_with_flat_optimizer_buffers_trains_the_same_chunk():
+    from kdac_jax.trainer import initial_key, make_train
+
+    results = []
+    for flat in (False, True):
+        config = tiny_config(flat_optimizer=flat)
+        trainer = make_train(config)
+        carry, _ = trainer.train_chunk(trainer.warmup(trainer.init(initial_key(config))))
+        results.append(_params(carry.train_state))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7), results[0], results[1])

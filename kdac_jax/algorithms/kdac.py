@@ -11,12 +11,11 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from kdac_jax import losses
 from kdac_jax.config import setting_label
 from kdac_jax.kernels import cuda_sort, fused_target, pallas_target
-from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
+from kdac_jax.learner import (adam, ActorCriticState, Learner, Policy, action_saturation,
                               actor_critic_finite_parts, deterministic_act,
                               deterministic_policy, gradient_step, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic, monotone_quantiles
@@ -159,7 +158,7 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
     actor = policy.module
     critic = QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
                             config.critic_layer_norm, config.monotone_head, config.matmul_dtype)
-    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
     sort = quantile_sort(config)
     kl_target = kl_target_from_pass(config, sort) if config.kl_regularization else None
     critic_at_samples = target_critic_pass(config, critic) if config.kl_regularization else None

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from kdac_jax.learner import (Learner, Policy, Step, action_saturation, adam_step,
+from kdac_jax.learner import (adam, Learner, Policy, Step, action_saturation, adam_step,
                               gradient_step, polyak)
 from kdac_jax.networks import CriticEnsemble, GaussianActor, sample_squashed
 from kdac_jax.replay_buffer import Transition
@@ -81,8 +81,8 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
     policy = make_policy(config, action_size)
     critic = soft.module
     target_entropy = -float(action_size)
-    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
-    alpha_opt = optax.adam(config.alpha_lr)
+    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
+    alpha_opt = adam(config, config.alpha_lr)
 
     def sample(actor_params, obs, key):
         return sample_squashed(*policy.module.apply(actor_params, obs), key)

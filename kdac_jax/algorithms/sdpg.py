@@ -20,10 +20,9 @@ Fields read: the shared ones, num_quantiles (n, the samples per state-action), h
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from kdac_jax import losses
-from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
+from kdac_jax.learner import (adam, ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, deterministic_act,
                               deterministic_policy, gradient_step, init_actor_critic, polyak, Step)
 from kdac_jax.networks import QuantileCritic
@@ -57,7 +56,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     n = config.num_quantiles
     critic = QuantileCritic(1, tuple(config.critic_hidden), config.critic_layer_norm,
                             matmul_dtype=config.matmul_dtype)
-    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
 
     def generate(params, obs, action, key):
         """n return samples per state-action, [B, n], from fresh N(0, 1) noise."""

@@ -15,9 +15,8 @@ Fields read: those, plus policy_noise, noise_clip, policy_delay (TD3).
 
 import jax
 import jax.numpy as jnp
-import optax
 
-from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
+from kdac_jax.learner import (adam, ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, adam_step,
                               deterministic_act, deterministic_policy, gradient_step,
                               init_actor_critic, polyak, Step)
@@ -51,7 +50,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
     critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm,
                             config.matmul_dtype)
     q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
-    actor_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
 
     def init(key) -> ActorCriticState:
         return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size)
