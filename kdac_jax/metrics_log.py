@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from kdac_jax.files import write_atomic
+
 
 def _plain(value):
     value = float(np.asarray(value))
@@ -93,9 +95,7 @@ class WandbLog:
         self._run = wandb.init(project=project, name=run_dir.name, dir=str(run_dir), config=config,
                                id=run_id, resume="allow")
         if run_id is None:
-            tmp = id_path.with_name(id_path.name + ".tmp")
-            tmp.write_text(self._run.id)
-            os.replace(tmp, id_path)
+            write_atomic(id_path, self._run.id)
 
     def write(self, record: dict) -> None:
         self._run.log({k: v for k, v in record.items() if k != "env_steps" and v is not None},

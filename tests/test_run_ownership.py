@@ -184,3 +184,27 @@ def test_each_rounded_interval_is_announced_as_it_runs(tmp_path, capfd):
     err = capfd.readouterr().err
     assert ("warmup_steps=198 runs as 200; log_every=250 logs every 248; eval_every=500 acts at 696, "
             "1,192, 1,688, ...; checkpoint_every=700 acts at 944, 1,440 and the end") in err
+
+
+def _records_agree(run_dir: pathlib.Path, total_steps: int, finished: bool) -> None:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    last = read_metrics(run_dir)[-1]["env_steps"]
+    assert saved["total_steps"] == checkpoint.load_config(run_dir).total_steps == total_steps
+    assert summary["env_steps"] == last == checkpoint.latest_step(run_dir) == summary["checkpoint_env_steps"]
+    assert summary["finished"] is finished and ("resume_command" in summary) is not finished
+
+
+def test_the_records_describe_the_same_run_after_a_rounding_a_stop_and_a_resume(tmp_path):
+    """summary.json, config.yaml, the newest checkpoint's config and the log agree: after a stop
+    part-way (total_steps 2,130, which runs as 2,132), then after a resume that extends the run."""
+    from kdac_jax import runner
+
+    config = config_lib.make_config({**SMALL, "total_steps": 2130, "output_dir": str(tmp_path),
+                                     "run_name": "run"})
+    run_dir = runner.new_run_dir(config)
+    runner.train(config, run_dir, progress=False, max_chunks=5)
+    _records_agree(run_dir, 2130, finished=False)
+    kdac_jax.train({"total_steps": 2600, "eval_every": 400}, run_dir=run_dir, resume=True, progress=False)
+    _records_agree(run_dir, 2600, finished=True)
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["eval_every"] == 400
