@@ -28,9 +28,9 @@ the package's version. Raise it with any change to what the carry holds, and rem
 fixture of a current run (tests/test_saved_format.py says how): a run of another layout is refused
 on resume by name. Checkpoints without the item were written by kdac-jax 0.1.0 before it recorded
 one; those of its last layout (this one) resume, older ones are refused by name."""
-CHECKPOINT_ENTRIES = {"_CHECKPOINT_METADATA", "commit_success.txt", "config", "state", "format"}
-"""What a checkpoint folder of this package holds: Orbax's metadata and commit marker, and the
-items this module saves."""
+ORBAX_MARKERS = ("_CHECKPOINT_METADATA", "commit_success.txt", "state")
+"""What marks a folder in checkpoints/ as a checkpoint this package saved (Orbax's step metadata and
+commit marker, the saved state's item), whichever Orbax version wrote it, damaged or not."""
 
 
 def package_version() -> str:
@@ -183,12 +183,13 @@ def remove_incomplete(run_dir, patience_s: float = 5.0) -> None:
 
 
 def _written_here(folder: pathlib.Path) -> bool:
-    """True for a folder that holds only what a checkpoint of this package holds (damaged or not)."""
+    """True for a checkpoint folder of this package (damaged or not): it holds one of Orbax's
+    markers and not a run's own files (a run made inside checkpoints/ by an older version)."""
     try:
         names = {p.name for p in folder.iterdir()}
     except OSError:
         return False
-    return bool(names) and names <= CHECKPOINT_ENTRIES
+    return bool(names & set(ORBAX_MARKERS)) and not names & {"config.yaml", "metrics.jsonl"}
 
 
 def own_steps(run_dir) -> list[int]:
