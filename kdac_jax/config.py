@@ -82,10 +82,15 @@ def owners(field: str) -> list[str]:
     return [name for name, fields in ALGORITHMS.items() if field in fields.owns]
 
 
+def spoken_list(names: list[str]) -> str:
+    """Names as a sentence lists them: 'a', 'a and b', 'a, b and c'."""
+    return " and ".join(filter(None, [", ".join(names[:-1]), names[-1]])) if names else ""
+
+
 def foreign_field_error(field: str, value, algorithm: str) -> "ConfigError":
     """The refusal of a value for a field that `algorithm` does not read."""
     default = RunConfig.__dataclass_fields__[field].default
-    return ConfigError(f"{field}={value!r} is invalid: it belongs to {' and '.join(owners(field))}, "
+    return ConfigError(f"{field}={value!r} is invalid: it belongs to {spoken_list(owners(field))}, "
                        f"and algorithm={algorithm!r} does not read it (leave it out: its default "
                        f"is {default!r})")
 

@@ -12,7 +12,8 @@ import pytest
 from kdac_jax import algorithms, cli, runner
 from kdac_jax import config as config_lib
 from kdac_jax.agent import member_hyperparams
-from kdac_jax.config import ALGORITHMS, ConfigError, RunConfig, foreign_fields, make_config, owners
+from kdac_jax.config import (ALGORITHMS, ConfigError, RunConfig, foreign_fields, make_config, owners,
+                             spoken_list)
 from kdac_jax.learner import Step
 from kdac_jax.run_dir import resume_config
 
@@ -77,7 +78,7 @@ def test_the_table_is_what_the_learner_reads(algorithm):
 def test_another_algorithms_field_is_refused_naming_its_owner(algorithm):
     for field in foreign_fields(algorithm):
         with pytest.raises(ConfigError, match=rf"^{field}=.* is invalid: it belongs to "
-                                              rf"{' and '.join(owners(field))}, and "
+                                              rf"{spoken_list(owners(field))}, and "
                                               rf"algorithm='{algorithm}' does not read it"):
             make_config({"env": "point_mass", "algorithm": algorithm, field: OTHER_VALUE[field]})
     for field in ALGORITHMS[algorithm].owns:
@@ -164,7 +165,7 @@ def test_another_algorithms_field_given_at_its_default_is_refused_too(algorithm,
     catalogue). A config file may hold it at its default: a run's config.yaml lists every field."""
     for field in foreign_fields(algorithm):
         default = RunConfig.__dataclass_fields__[field].default
-        message = rf"^{field}={default!r} is invalid: it belongs to {' and '.join(owners(field))}"
+        message = rf"^{field}={default!r} is invalid: it belongs to {spoken_list(owners(field))}"
         with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
             make_config({"env": "point_mass", "algorithm": algorithm, field: default})
         (tmp_path / "c.yaml").write_text(f"{field}: {yaml_value(default)}\n")
@@ -174,3 +175,11 @@ def test_another_algorithms_field_given_at_its_default_is_refused_too(algorithm,
 
 def yaml_value(value) -> str:
     return "null" if value is None else str(value).lower() if isinstance(value, bool) else repr(value)
+
+
+def test_owners_in_a_refusal_read_as_a_sentence_for_any_number_of_them():
+    assert [spoken_list(names) for names in (["kdac"], ["sac", "tqc"], ["kdac", "tqc", "sdpg"])] == [
+        "kdac", "sac and tqc", "kdac, tqc and sdpg"]
+    with pytest.raises(ConfigError, match="num_quantiles=8 is invalid: it belongs to kdac, tqc and sdpg, "
+                                          "and algorithm='td3' does not read it"):
+        make_config({"env": "point_mass", "algorithm": "td3", "num_quantiles": 8})
