@@ -47,6 +47,21 @@ class AlgorithmFields:
     explore_noise: float = 0.1
     """Its acting noise std where the config leaves `explore_noise` unset (None): the paper's
     baselines explore with N(0, 0.1) noise on the online actor (its Table II)."""
+    samples_actions: bool = False
+    """Whether its actor is stochastic and explores by sampling its policy: it has no target actor
+    to act with and takes no acting noise (both are refused)."""
+    checks: tuple = ()
+    """Its own checks of a config, beyond each field's range: functions of the config returning
+    (field, what is allowed) where the config is invalid, else None."""
+
+
+def _tqc_keeps_atoms(config) -> tuple[str, str] | None:
+    """TQC drops d = round(drop_share x N) of each critic's N atoms (`tqc.dropped_per_critic`)."""
+    dropped = round(config.drop_share * config.num_quantiles)
+    if dropped >= config.num_quantiles:
+        return "drop_share", (f"must leave atoms in the target: round(drop_share x num_quantiles) = "
+                              f"{dropped} of num_quantiles={config.num_quantiles} per critic would be dropped")
+    return None
 
 
 ALGORITHMS = {
@@ -58,9 +73,9 @@ ALGORITHMS = {
     "ddpg": AlgorithmFields(),
     "td3": AlgorithmFields(owns=("policy_noise", "noise_clip", "policy_delay")),
     # a stochastic actor with no target copy explores by sampling its online policy
-    "sac": AlgorithmFields(owns=("init_alpha", "alpha_lr"), explore_noise=0.0),
+    "sac": AlgorithmFields(owns=("init_alpha", "alpha_lr"), explore_noise=0.0, samples_actions=True),
     "tqc": AlgorithmFields(owns=("num_quantiles", "init_alpha", "alpha_lr", "num_critics", "drop_share"),
-                           explore_noise=0.0),
+                           explore_noise=0.0, samples_actions=True, checks=(_tqc_keeps_atoms,)),
     "sdpg": AlgorithmFields(owns=("num_quantiles", "huber_kappa")),
 }
 """Algorithm name -> its own fields and acting defaults: the one list of algorithm names
@@ -587,12 +602,11 @@ class RunConfig:
         need(self.policy_delay >= 1, "policy_delay", "must be a positive integer")
         need(self.num_critics >= 1, "num_critics", "must be a positive integer")
         need(0.0 <= self.drop_share < 1.0, "drop_share", "must be in [0, 1)")
-        if self.algorithm == "tqc":  # tqc.dropped_per_critic: d = round(drop_share x N) of N atoms
-            dropped = round(self.drop_share * self.num_quantiles)
-            need(dropped < self.num_quantiles, "drop_share",
-                 f"must leave atoms in the target: round(drop_share x num_quantiles) = {dropped} "
-                 f"of num_quantiles={self.num_quantiles} per critic would be dropped")
-        if self.algorithm in ("sac", "tqc"):  # a stochastic actor explores by sampling
+        for check in ALGORITHMS[self.algorithm].checks:
+            failed = check(self)
+            if failed:
+                need(False, *failed)
+        if ALGORITHMS[self.algorithm].samples_actions:  # a stochastic actor explores by sampling
             need(self.acting_actor == "online", "act_with",
                  f"must be online or auto for algorithm={self.algorithm} (it has no target actor)")
             need(self.acting_noise == 0, "explore_noise",

@@ -183,3 +183,17 @@ def test_owners_in_a_refusal_read_as_a_sentence_for_any_number_of_them():
     with pytest.raises(ConfigError, match="num_quantiles=8 is invalid: it belongs to kdac, tqc and sdpg, "
                                           "and algorithm='td3' does not read it"):
         make_config({"env": "point_mass", "algorithm": "td3", "num_quantiles": 8})
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_an_algorithm_that_samples_its_actions_takes_no_noise_and_no_target_actor(algorithm):
+    """Read from the registry (`samples_actions`), so a new stochastic algorithm gets the refusal
+    by declaring it: no name list in the validation to join by hand."""
+    noisy = {"env": "point_mass", "algorithm": algorithm, "explore_noise": 0.1}
+    if ALGORITHMS[algorithm].samples_actions:
+        with pytest.raises(ConfigError, match=f"explore_noise=0.1 is invalid: must be 0 for algorithm={algorithm}"):
+            make_config(noisy)
+        with pytest.raises(ConfigError, match="act_with=.target. is invalid: must be online or auto"):
+            make_config({"env": "point_mass", "algorithm": algorithm, "act_with": "target"})
+    else:
+        assert make_config(noisy).acting_noise == 0.1
