@@ -219,7 +219,8 @@ def _unwritable_folder(out: pathlib.Path) -> str | None:
         return f"cannot be written: {str(existing)!r} is not writable"
     from kdac_jax.run_dir import replaces_run_file
 
-    return replaces_run_file(out / "learning_curves.png")
+    why = replaces_run_file(out / "learning_curves.png")
+    return f"cannot be written: {why}" if why else None
 
 
 def main(argv=None):

@@ -167,7 +167,8 @@ def test_no_curve_is_silently_dropped_and_bad_outputs_are_refused_up_front(tmp_p
     assert "--threshold nan is invalid: must be a finite return" in _refused(
         ["--group", f"A={a}", "--threshold", "nan", *out], capsys)
     (a / "config.yaml").write_text("env: point_mass\n")  # a is now a run dir: its tb/ is the run's
-    assert "which no output may replace" in _refused(["--group", f"A={a}", "--out", str(a / "tb")], capsys)
+    said = _refused(["--group", f"A={a}", "--out", str(a / "tb")], capsys)
+    assert f"--out {str(a / 'tb')!r} cannot be written: it is 'tb" in said and "which no output may replace" in said
     assert not (tmp_path / "p").exists() and not (a / "tb").exists()
 
 
