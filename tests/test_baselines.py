@@ -330,3 +330,26 @@ def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
         np.testing.assert_allclose(new, ref, rtol=0.05, atol=2e-3)
     loss, ref_loss = (float(m["critic_loss"]) for m in (mixed_metrics, plain_metrics))
     assert np.isfinite(loss) and loss != ref_loss and abs(loss - ref_loss) < 2e-2 * abs(ref_loss)
+
+
+def test_a_soft_actor_critic_variant_is_its_critics_and_target_only():
+    """The soft actor-critic's pieces take a variant without copying them: REDQ's target, the min
+    over a random pair of an ensemble of 4 critics, drawn with the key the target receives."""
+    config = make_config({"env": "point_mass", "algorithm": "sac", "batch_size": B, "warmup_steps": B,
+                          "actor_hidden": [16], "critic_hidden": [16]})
+    pairs = []
+
+    def random_pair_target(q_next, log_prob, alpha, reward, discount, key):
+        pair = jax.random.choice(key, q_next.shape[0], (2,), replace=False)
+        pairs.append(pair)
+        return sac.soft_td_target(q_next[pair], log_prob, alpha, reward, discount)
+
+    soft = sac.SoftCritic(module=networks.CriticEnsemble(4, 1, (16,)), target=random_pair_target,
+                          loss=sac.twin_soft_critic_loss, estimate=lambda q: jnp.mean(q[..., 0], axis=0))
+    learner = sac.make_soft_actor_critic(config, OBS, ACT, soft)
+    state = learner.init(jax.random.PRNGKey(0))
+    batch = random_transitions(jax.random.PRNGKey(1), B, OBS, ACT)
+    new, metrics = learner.update(state, batch, jax.random.PRNGKey(2), Step.at(B, 0), {})
+    assert jax.tree.leaves(new.critic_params)[0].shape[0] == 4 and np.isfinite(metrics["critic_loss"])
+    chosen = np.asarray(pairs[-1])
+    assert len(set(chosen.tolist())) == 2 and all(0 <= c < 4 for c in chosen)

@@ -43,7 +43,8 @@ class SoftState:
 @dataclasses.dataclass(frozen=True)
 class SoftCritic:
     """What distinguishes one soft actor-critic from another (SAC, TQC): the critics and
-    - `target(q_next [C, B, M], log_prob_next [B], alpha, reward [B], discount [B]) -> y`;
+    - `target(q_next [C, B, M], log_prob_next [B], alpha, reward [B], discount [B], key) -> y`,
+      `key` a PRNG key of the target's own (for a target over a random subset of the critics);
     - `loss(q [C, B, M], y) -> scalar`;
     - `estimate(q [C, B, M]) -> [B]`: the value the actor ascends (and evaluation reports)."""
 
@@ -68,6 +69,29 @@ def temperature_loss(log_alpha, log_prob, target_entropy):
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
 
 
+def squashed_sample(policy: Policy, actor_params, obs, key):
+    """a ~ pi(.|s), reparameterised through the tanh-squashed Gaussian, and log pi(a|s)."""
+    return sample_squashed(*policy.module.apply(actor_params, obs), key)
+
+
+def sampling_act(policy: Policy):
+    """Acting by sampling the policy (a stochastic actor's exploration): `act(state, obs, key)`."""
+    return lambda state, obs, key: squashed_sample(policy, state.actor_params, obs, key)[0]
+
+
+def temperature_step(alpha_opt, log_alpha, alpha_opt_state, log_prob, target_entropy):
+    """One Adam step of log alpha down `temperature_loss`: (new log alpha, new optimiser state)."""
+    grad = jax.grad(temperature_loss)(log_alpha, log_prob, target_entropy)
+    return adam_step(alpha_opt, grad, alpha_opt_state, log_alpha)
+
+
+def soft_finite_parts(state, metrics) -> dict:
+    """What must stay finite in a soft actor-critic: the critic loss with the online and target
+    critics; the actor loss with the actor and log alpha."""
+    return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
+            "actor": (metrics["actor_loss"], state.actor_params, state.log_alpha)}
+
+
 def make_policy(config, action_size: int) -> Policy:
     """The deterministic policy of a Gaussian actor: its mean action tanh(mu(s))."""
     actor = GaussianActor(action_size, tuple(config.actor_hidden), config.actor_layer_norm,
@@ -84,8 +108,7 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
     actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
     alpha_opt = adam(config, config.alpha_lr)
 
-    def sample(actor_params, obs, key):
-        return sample_squashed(*policy.module.apply(actor_params, obs), key)
+    sample = lambda actor_params, obs, key: squashed_sample(policy, actor_params, obs, key)
 
     def init(key) -> SoftState:
         actor_key, critic_key = jax.random.split(key)
@@ -103,7 +126,8 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
         next_action, next_log_prob = sample(state.actor_params, batch.next_obs, key)
         target = jax.lax.stop_gradient(soft.target(
             critic.apply(state.target_critic_params, batch.next_obs, next_action), next_log_prob,
-            jnp.exp(state.log_alpha), batch.reward, config.discount * (1.0 - batch.terminated)))
+            jnp.exp(state.log_alpha), batch.reward, config.discount * (1.0 - batch.terminated),
+            jax.random.fold_in(key, 1)))  # the target's own key; `key` samples a' as before
         q = critic.apply(critic_params, batch.obs, batch.action)
         return soft.loss(q, target), {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
 
@@ -121,9 +145,8 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
         a_loss, (log_prob, action), actor_params, actor_opt_state = gradient_step(
             actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params, alpha,
             batch.obs, actor_key)
-        alpha_grad = jax.grad(temperature_loss)(state.log_alpha, log_prob, target_entropy)
-        log_alpha, alpha_opt_state = adam_step(alpha_opt, alpha_grad, state.alpha_opt_state,
-                                               state.log_alpha)
+        log_alpha, alpha_opt_state = temperature_step(alpha_opt, state.log_alpha, state.alpha_opt_state,
+                                                      log_prob, target_entropy)
         state = state.replace(
             actor_params=actor_params, critic_params=critic_params,
             target_critic_params=polyak(config, critic_params, state.target_critic_params),
@@ -135,18 +158,11 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
                    **c_aux}
         return state, metrics
 
-    def act(state: SoftState, obs, key):
-        return sample(state.actor_params, obs, key)[0]
-
     def value(state: SoftState, obs, action, env_steps, hparams):
         return soft.estimate(critic.apply(state.critic_params, obs, action))
 
-    def finite_parts(state: SoftState, metrics):
-        return {"critic": (metrics["critic_loss"], state.critic_params, state.target_critic_params),
-                "actor": (metrics["actor_loss"], state.actor_params, state.log_alpha)}
-
-    return Learner(init=init, update=update, act=act, policy=policy.apply, value=value,
-                   finite_parts=finite_parts, last_metrics=(), obs_size=obs_size,
+    return Learner(init=init, update=update, act=sampling_act(policy), policy=policy.apply,
+                   value=value, finite_parts=soft_finite_parts, last_metrics=(), obs_size=obs_size,
                    action_size=action_size)
 
 
@@ -154,6 +170,8 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     """SAC: two critics of one Q value each, the min of the two in the target and the actor loss."""
     soft = SoftCritic(module=CriticEnsemble(2, 1, tuple(config.critic_hidden),
                                             config.critic_layer_norm, config.matmul_dtype),
-                      target=soft_td_target, loss=twin_soft_critic_loss,
+                      target=lambda q, log_prob, alpha, reward, discount, key: soft_td_target(
+                          q, log_prob, alpha, reward, discount),
+                      loss=twin_soft_critic_loss,
                       estimate=lambda q: jnp.min(q[..., 0], axis=0))
     return make_soft_actor_critic(config, obs_size, action_size, soft)

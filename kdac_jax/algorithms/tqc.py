@@ -50,7 +50,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         module=CriticEnsemble(config.num_critics, config.num_quantiles,
                               tuple(config.critic_hidden), config.critic_layer_norm,
                               config.matmul_dtype),
-        target=lambda q, log_prob, alpha, reward, discount: truncated_mixture_target(
+        target=lambda q, log_prob, alpha, reward, discount, key: truncated_mixture_target(
             q, log_prob, alpha, reward, discount, kept),
         loss=quantile_huber_loss, estimate=lambda q: jnp.mean(q, axis=(0, 2)))
     return make_soft_actor_critic(config, obs_size, action_size, soft)
