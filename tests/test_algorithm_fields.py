@@ -115,7 +115,7 @@ def test_an_algorithms_acting_defaults_hold_however_the_config_is_made(algorithm
         assert (config.acting_actor, config.acting_noise) == expected
     explicit = dataclasses.replace(made[2], act_with=expected[0], explore_noise=expected[1]).validate()
     assert traced_act(made[2]) == traced_act(explicit)
-    if algorithm not in ("sac", "tqc"):  # the check can fail: other acting traces another act
+    if not ALGORITHMS[algorithm].samples_actions:  # the check can fail: other acting traces another act
         other = "online" if expected[0] == "target" else "target"
         assert traced_act(made[2]) != traced_act(dataclasses.replace(explicit, act_with=other))
 

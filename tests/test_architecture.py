@@ -88,5 +88,5 @@ def test_the_algorithm_names_are_the_same_everywhere():
     from kdac_jax import algorithms, config
 
     assert list(config.ALGORITHMS) == list(algorithms.ALGORITHMS)
-    with pytest.raises(config.ConfigError, match="algorithm='redq' is invalid: must be one of kdac, ddpg"):
-        config.make_config({"algorithm": "redq"})
+    with pytest.raises(config.ConfigError, match="algorithm='no_such_algorithm' is invalid: must be one of kdac, ddpg"):
+        config.make_config({"algorithm": "no_such_algorithm"})

@@ -83,7 +83,9 @@ def test_the_actor_step_goes_down_its_objective_against_the_updated_online_criti
     gradient = _flat(jax.grad(objective)(state.actor_params, after.replace(actor_params=state.actor_params)))
     significant = np.abs(gradient) > 1e-6 * np.max(np.abs(gradient))
     agree = np.mean(np.sign(moved[significant]) == -np.sign(gradient[significant]))
-    assert agree > (0.85 if name == "sdpg" else 0.99), agree  # SDPG's value draws other noise
+    # all agree where the objective is the learner's own (KDAC, DDPG, TD3, SAC, TQC: 1.0); SDPG's
+    # value draws other noise than its actor loss (0.9+); a wrong gradient agrees about half the time
+    assert agree > 0.85, agree
     # Adam's first step: lr g / (|g| + eps), lr but where |g| is near eps
     np.testing.assert_allclose(np.median(np.abs(moved[significant])), config.actor_lr, rtol=0.01)
 
