@@ -32,8 +32,8 @@ _held: dict[str, object] = {}  # run dirs this process owns -> their open lock f
 _created: set[str] = set()  # run dirs this process made (the only ones its clean-up may remove)
 RUN_FILES = {"config.yaml", "metrics.jsonl", "tb", "checkpoints", LOCK_FILE, "summary.json",
              "unrestorable_checkpoints", "sweep"}
-"""What a run dir of this package holds (and the temporary files of `files.atomic_path` that a kill
-left); a folder with anything else is not one."""
+"""What a run dir of this package holds, besides the temporary files a kill may leave of
+`files.atomic_path` (`files.is_partial`); a folder with anything else is not one."""
 
 
 class RunDirError(RuntimeError):
