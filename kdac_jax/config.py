@@ -481,24 +481,17 @@ class RunConfig:
         whole, tail = divmod(left - rest, self.chunk_env_steps)
         return [rest] * bool(rest) + [self.chunk_env_steps] * whole + [tail] * bool(tail)
 
-    def record_steps(self) -> typing.Iterator[int]:
-        """The env steps at which a run from the start writes its log records: each chunk's end."""
-        step = self.warmup_env_steps * self.num_envs
-        for length in self.chunk_lengths(step):
-            step += length * self.num_envs
-            yield step
-
     def steps_crossing(self, every: int, count: int) -> list[int]:
-        """The env steps of the first `count` records that reach a multiple of `every` they had not
-        reached: where an evaluation or a checkpoint "every `every` env steps" happens (and at the
-        end of the run, always)."""
-        before, at = self.warmup_env_steps * self.num_envs, []
-        for step in self.record_steps():
-            if len(at) == count:
-                break
-            if step // every > before // every:
-                at.append(step)
-            before = step
+        """The env steps of the first `count` log records (of a run from the start) that reach a
+        multiple of `every` they had not reached: where an evaluation or a checkpoint "every `every`
+        env steps" happens (and at the end of the run, always). Records come after the warmup every
+        chunk of `chunk_env_steps` vectorised steps, the last at the end."""
+        start, chunk, at = self.warmup_env_steps * self.num_envs, self.chunk_env_steps * self.num_envs, []
+        multiple = start // every + 1
+        while len(at) < count and multiple * every <= self.end_env_steps:
+            step = min(start + -(-(multiple * every - start) // chunk) * chunk, self.end_env_steps)
+            at.append(step)
+            multiple = step // every + 1
         return at
 
     def rounding_notes(self) -> list[str]:

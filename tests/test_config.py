@@ -236,3 +236,26 @@ def test_a_recipe_is_asked_for_by_name_and_a_slow_cpu_names_it(tmp_path, monkeyp
     assert "--config" not in runner._slow_device_line(make_config({"env": "halfcheetah"}), 3.0, 1, 100)
     monkeypatch.chdir(ROOT)  # where no file is named ant_cpu: the recipe's run is not sent to itself
     assert "--config" not in runner._slow_device_line(make_config({}, "ant_cpu"), 3.0, 1, 100)
+
+
+@pytest.mark.parametrize("fields", [
+    {}, {"env": "point_mass"}, {"env": "point_mass", "num_envs": 4, "warmup_steps": 198, "log_every": 250,
+                                "eval_every": 500, "checkpoint_every": 700, "total_steps": 2000},
+    {"env": "point_mass", "num_envs": 8, "log_every": 3, "eval_every": 7, "total_steps": 100_000},
+    {"env": "point_mass", "num_envs": 2, "log_every": 1000, "eval_every": 300, "total_steps": 9_001}])
+def test_the_announced_event_steps_are_the_runners(fields):
+    """steps_crossing (what the start announces) against the runner's own rule over the run's
+    chunks: an event at each record that crosses a multiple of the interval."""
+    config = make_config(fields)
+    step = config.warmup_env_steps * config.num_envs
+    records = []
+    for length in config.chunk_lengths(step):
+        step += length * config.num_envs
+        records.append(step)
+    for every in (config.eval_every, config.checkpoint_every):
+        before, crossed = config.warmup_env_steps * config.num_envs, []
+        for record in records:
+            if record // every > before // every:
+                crossed.append(record)
+            before = record
+        assert config.steps_crossing(every, 5) == crossed[:5]
