@@ -1,5 +1,5 @@
-"""SDPG (Singh, Zhang and Chen 2020, "Sample-based Distributional Policy Gradient"), the paper's
-sample-based distributional baseline, on the same trainer as KDAC.
+"""SDPG (Singh, Lee and Chen, "Sample-based Distributional Policy Gradient", arXiv 2020, L4DC 2022),
+the paper's sample-based distributional baseline, on the same trainer as KDAC.
 
 A DDPG-style actor-critic whose critic is a generator: G(s, a, eps) maps n noise values
 eps_1..eps_n ~ N(0, 1) to n samples of the return distribution Z(s, a).
