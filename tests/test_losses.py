@@ -144,9 +144,12 @@ def test_clipped_quantile_huber_loss_ignores_clipped_entries():
 
 
 def test_clipped_quantile_huber_loss_gradient_only_to_kept_quantiles():
+    """Draws of its own (not the module's RNG, whose state depends on which tests ran before in
+    the worker): a kept quantile's gradient can cancel to exactly 0 for some draws."""
     B, N, K = 2, 6, 2
-    quantiles = RNG.normal(size=(B, N)).astype(np.float32)
-    target = RNG.normal(size=(B, N)).astype(np.float32)
+    rng = np.random.default_rng(17)
+    quantiles = rng.normal(size=(B, N)).astype(np.float32)
+    target = rng.normal(size=(B, N)).astype(np.float32)
     g_q, g_t = jax.grad(losses.clipped_quantile_huber_loss, argnums=(0, 1))(quantiles, target, K)
     ranks = np.argsort(np.argsort(quantiles, -1), -1)
     assert np.all(g_q[ranks >= N - K] == 0.0)
