@@ -5,6 +5,7 @@ mid-save leaves nothing that `latest_step` would pick up; the previous checkpoin
 """
 
 import contextlib
+import errno
 import importlib.metadata
 import logging
 import pathlib
@@ -68,13 +69,18 @@ def _quiet():
         absl_logging.set_verbosity(before)
 
 
+WRITE_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+"""A full disk, a file-size limit, a disk quota: the failed writes that a save raises to its caller."""
+
+
 def _drop_closed_loop_reports() -> None:
     """Once per process that saves: after a failed write (a full disk, a file-size limit) Orbax's
     other write tasks report the same failure again, as tracebacks from threads and at garbage
     collection, after the failure itself has been raised to the caller: asyncio's "Task (or
     _GatheringFuture) exception was never retrieved" for Orbax's serialisation tasks, and TensorStore's callbacks into the
-    closed event loop ("Event loop is closed", through sys.unraisablehook). Those two are dropped;
-    every other report is kept."""
+    closed event loop ("Event loop is closed", through sys.unraisablehook), and the log line with
+    traceback of the write thread whose write failed (absl's, which can come after the save's
+    quiet spell has ended). Those are dropped; every other report is kept."""
     hook = sys.unraisablehook
     if getattr(hook, "drops_closed_loop_reports", False):
         return
@@ -87,9 +93,15 @@ def _drop_closed_loop_reports() -> None:
         message = record.getMessage()
         return not ("exception was never retrieved" in message.splitlines()[0] and "orbax" in message)
 
+    def orbax_thread(record) -> bool:  # Orbax's write threads log a failed write (absl, ERROR)
+        failed = record.exc_info[1] if record.exc_info else None
+        return not (isinstance(failed, OSError) and failed.errno in WRITE_ERRNOS
+                    and "raised an exception" in record.getMessage())
+
     unraisable.drops_closed_loop_reports = True
     sys.unraisablehook = unraisable
     logging.getLogger("asyncio").addFilter(orbax_task)
+    logging.getLogger("absl").addFilter(orbax_thread)
 
 
 def _manager(run_dir, read_only: bool = True) -> ocp.CheckpointManager:

@@ -170,3 +170,22 @@ def test_kill_during_save_leaves_previous_checkpoint_usable(tmp_path):
     assert int(restored.env_steps) == 400
     summary = runner.train(config, run_dir, resume=True, progress=False)
     assert summary["finished"] and summary["env_steps"] == config.total_steps
+
+
+def test_a_write_threads_report_of_a_failed_write_is_dropped_and_others_are_kept(caplog):
+    """Orbax's write thread logs a failed write with its traceback (absl, ERROR), possibly after
+    the save's quiet spell: the failure is already raised to the caller, so that line is dropped."""
+    import errno
+
+    from absl import logging as absl_logging
+
+    checkpoint._drop_closed_loop_reports()
+    logger = absl_logging.get_absl_logger()
+    for err in (OSError(errno.ENOSPC, "No space left on device"), ValueError("something else")):
+        try:
+            raise err
+        except Exception:
+            logger.exception("[thread=x] _SignalingThread.run() raised an exception: %s", err)
+    messages = [r.getMessage() for r in caplog.records]
+    assert not any("No space left" in m for m in messages)
+    assert any("something else" in m for m in messages)
