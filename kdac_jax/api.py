@@ -43,13 +43,13 @@ def resume_run(run_dir, overrides: dict) -> config_lib.RunConfig:
 def check_this_process(config: config_lib.RunConfig) -> None:
     """What only the running process can tell, before any compile: the devices exist, the replay
     buffers fit in their memory, and the CUDA kernels the learner's settings ask for
-    (`algorithms.Algorithm.cuda_kernels`; KDAC: sort_kernel, target_kernel) can run and are built."""
+    (`AlgorithmSettings.cuda_kernels`; KDAC: sort_kernel, target_kernel) can run and are built."""
     from kdac_jax import algorithms, runner, sharding
 
     runner.use_compilation_cache(config)  # the checks below may compile (an env's reset)
     num_devices = sharding.resolve_num_devices(config)
     check_buffer_fits(config, num_devices)
-    for field, kernel in algorithms.of(config).cuda_kernels(config).items():
+    for field, kernel in algorithms.cuda_kernels(config).items():
         if num_devices > 1:  # XLA would gather every sharded operand of the custom call
             raise config_lib.ConfigError(
                 f"{field}='cuda' is invalid with {num_devices} devices: the kernel has no "

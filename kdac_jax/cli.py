@@ -12,22 +12,23 @@ EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
 
 
-# --help groups: (title, first field of the group); fields follow RunConfig's order
+# --help groups of the shared fields: (title, first field of the group), in SharedFields' order;
+# each algorithm's own fields follow under its title (`AlgorithmSettings.title`)
 HELP_GROUPS = (("algorithm and environment", "algorithm"), ("devices and seeds", "num_devices"),
                ("networks", "actor_hidden"), ("optimisation and replay", "actor_lr"),
-               ("KDAC: target, clipping (paper eqs. 23-29); acting, every algorithm", "eta"),
-               ("baselines (paper Section IV)", "policy_noise"),
+               ("acting, every algorithm", "explore_noise"),
                ("logging, evaluation, checkpoints", "log_every"))
-CHOICES = {"algorithm": "{" + ",".join(config_lib.ALGORITHMS) + "}", "backend": "{mjx,generalized,positional,spring}", "target_dtype": "{float32,bfloat16}",
-           "matmul_dtype": "{float32,bfloat16}",
-           "sort_kernel": "{xla,cuda}", "target_kernel": "{auto,xla,cuda}",
-           "target_mlp": "{" + ",".join(config_lib.TARGET_MLPS) + "}", "quantile_head": "{free,monotone}",
-           "act_with": "{" + ",".join(config_lib.ACT_WITH) + "}", "sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
+METAVARS = {"sweep": "'NAME=V,V NAME/NAME=V/V,V/V'"}
 
 
 def _metavar(name: str, default) -> str:
-    if name in CHOICES:
-        return CHOICES[name]
+    choices = config_lib.RunConfig.__dataclass_fields__[name].metadata.get("choices")
+    if name == "algorithm":
+        choices = tuple(config_lib.ALGORITHMS)
+    if choices:
+        return "{" + ",".join(choices) + "}"
+    if name in METAVARS:
+        return METAVARS[name]
     if isinstance(default, tuple):
         return "[INT,...]"
     return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR", type(None): "FLOAT"}[type(default)]
@@ -81,28 +82,34 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
                              "here override its saved config where allowed)")
     parser.add_argument("--no_progress", action="store_true",
                         help="one plain line per chunk instead of a progress bar")
-    docs = config_lib.field_docs()
+    docs = config_lib.field_docs(algorithm)
     defaults = config_lib.RunConfig()
     in_presets = config_lib.preset_fields()
     foreign = set(config_lib.foreign_fields(algorithm)) if algorithm in config_lib.ALGORITHMS else set()
     env, algorithm = env or defaults.env, algorithm or defaults.algorithm
     preset = _preset(config_lib.preset_path(env))
-    chosen = config_lib.ALGORITHMS.get(algorithm)
-    starts = dict((first, title) for title, first in HELP_GROUPS)
-    group = parser
+    traced = config_lib.ALGORITHMS[algorithm].traced if algorithm in config_lib.ALGORITHMS else ()
+    groups = {}
     for name in config_lib.field_names():
-        if name in starts:  # the KDAC group holds only the acting fields for another algorithm
-            group = parser.add_argument_group("acting" if name in foreign and name == "eta" else starts[name])
+        title = dict((first, title) for title, first in HELP_GROUPS).get(name)
+        if title:
+            group = groups[title] = parser.add_argument_group(title)
+        elif config_lib.owners(name):  # under the chosen algorithm's title, else its first owner's
+            owner = algorithm if algorithm in config_lib.owners(name) else config_lib.owners(name)[0]
+            title = config_lib.ALGORITHMS[owner].title
+            group = groups.get(title) or groups.setdefault(title, parser.add_argument_group(title))
         default = getattr(defaults, name)
         note = f"default {_shown(default)}"
         if name in preset and name != "env":
             note += f"; {env} preset: {_shown(preset[name])}"
         elif name in in_presets:
             note += "; set by some presets"
-        if name in ("act_with", "explore_noise") and chosen:  # what auto / null means here
-            note += f", for {algorithm} {_shown(getattr(chosen, name))}"
+        if name in config_lib.algorithms.AUTO_FIELDS and algorithm in config_lib.ALGORITHMS:
+            note += f", for {algorithm} {_shown(config_lib.algorithm_default(algorithm, name))}"
         if config_lib.owners(name):
-            note += f"; read by {', '.join(config_lib.owners(name))}"
+            note += f"; read by {config_lib.spoken_list(config_lib.owners(name))}"
+        if name in traced:
+            note += "; a --sweep may vary it"
         group.add_argument(f"--{name}", metavar=_metavar(name, default), default=None,
                            help=argparse.SUPPRESS if name in foreign else f"{docs.get(name, '')} ({note})")
     return parser

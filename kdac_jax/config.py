@@ -1,12 +1,14 @@
 """One typed, frozen run configuration: loaded from `configs/*.yaml`, overridden from the command line,
-validated once (before anything is compiled) with errors that name the field and the allowed range."""
+validated once (before anything is compiled) with errors that name the field and the allowed range.
 
-import ast
+`RunConfig` is composed of the fields every algorithm reads (`SharedFields`, here) and each
+algorithm's own, declared in its settings module and registered in `kdac_jax.algorithms`; this
+module holds no algorithm's fields and names no algorithm."""
+
 import dataclasses
 import fractions
 import functools
 import importlib.util
-import inspect
 import math
 import pathlib
 import re
@@ -15,73 +17,20 @@ import typing
 
 import yaml
 
+from kdac_jax import algorithms
+from kdac_jax.settings import NOT_SET, field_docs as declared_docs, is_positive, range_error, setting, spoken_list
+
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "configs"  # package data; configs/ links here
 PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gym:HalfCheetah-v5",
                "gym:Walker2d-v5", "gym:Swimmer-v5", "gym:BipedalWalker-v3")
 """Envs that ship a preset (the paper's Table III); a missing preset file for one is an error."""
-
-
-POSITIVE_FLOATS = ("actor_lr", "critic_lr", "eta", "k_decay", "huber_kappa", "init_alpha", "alpha_lr",
-                   "target_smoothing", "update_ratio")
-"""Float fields that must be > 0 (0 is refused too)."""
 INT32_MAX = 2**31 - 1
 FLOAT32_MAX = 3.4028234663852886e38
 FLOAT32_TINY = 1.1754943508222875e-38  # the smallest normal float32
 HOST_ENV_PREFIX = "gym:"
 """Names gym:<id> are gymnasium envs stepped on the host; every other name is a JAX env."""
-
-
-@dataclasses.dataclass(frozen=True)
-class AlgorithmFields:
-    """The settings one algorithm has beside those every algorithm reads (env, networks, optimiser,
-    replay, acting, logging)."""
-
-    owns: tuple[str, ...] = ()
-    """Fields that only some algorithms read, this one among them; a config for another algorithm
-    must leave them at their defaults (`foreign_fields`)."""
-    traced: tuple[str, ...] = ()
-    """Of those, the ones its learner takes traced: what a sweep may vary, since the agents of one
-    compiled program can differ only in those."""
-    act_with: str = "online"
-    """Its actor that collects experience where the config leaves `act_with` at auto."""
-    explore_noise: float = 0.1
-    """Its acting noise std where the config leaves `explore_noise` unset (None): the paper's
-    baselines explore with N(0, 0.1) noise on the online actor (its Table II)."""
-    samples_actions: bool = False
-    """Whether its actor is stochastic and explores by sampling its policy: it has no target actor
-    to act with and takes no acting noise (both are refused)."""
-    checks: tuple = ()
-    """Its own checks of a config, beyond each field's range: functions of the config returning
-    (field, what is allowed) where the config is invalid, else None."""
-
-
-def _tqc_keeps_atoms(config) -> tuple[str, str] | None:
-    """TQC drops d = round(drop_share x N) of each critic's N atoms (`tqc.dropped_per_critic`)."""
-    dropped = round(config.drop_share * config.num_quantiles)
-    if dropped >= config.num_quantiles:
-        return "drop_share", (f"must leave atoms in the target: round(drop_share x num_quantiles) = "
-                              f"{dropped} of num_quantiles={config.num_quantiles} per critic would be dropped")
-    return None
-
-
-ALGORITHMS = {
-    "kdac": AlgorithmFields(
-        owns=("num_quantiles", "quantile_head", "eta", "k_start", "k_end", "k_decay", "mc_samples",
-              "mc_noise_mean", "mc_noise_std", "mc_clip_actions", "sort_kernel", "target_kernel",
-              "target_mlp", "target_dtype", "kl_regularization", "huber_kappa"),
-        traced=("k_start", "k_end", "eta"), act_with="target", explore_noise=0.0),  # Algorithm 1
-    "ddpg": AlgorithmFields(),
-    "td3": AlgorithmFields(owns=("policy_noise", "noise_clip", "policy_delay")),
-    # a stochastic actor with no target copy explores by sampling its online policy
-    "sac": AlgorithmFields(owns=("init_alpha", "alpha_lr"), explore_noise=0.0, samples_actions=True),
-    "tqc": AlgorithmFields(owns=("num_quantiles", "init_alpha", "alpha_lr", "num_critics", "drop_share"),
-                           explore_noise=0.0, samples_actions=True, checks=(_tqc_keeps_atoms,)),
-    "sdpg": AlgorithmFields(owns=("num_quantiles", "huber_kappa")),
-}
-"""Algorithm name -> its own fields and acting defaults: the one list of algorithm names
-(`kdac_jax.algorithms` has their learners under the same names, in the same order). An algorithm's
-defaults live here, not in a preset file, so that they apply however a config is made (flags, YAML,
-`RunConfig(algorithm=...)`, `dataclasses.replace`)."""
+ALGORITHMS = algorithms.ALGORITHMS
+"""The registry (`kdac_jax.algorithms.ALGORITHMS`), under the name the config's users know."""
 
 
 def check_algorithm(name) -> None:
@@ -92,14 +41,7 @@ def check_algorithm(name) -> None:
         raise ConfigError(f"algorithm={name!r} is invalid: must be one of {', '.join(ALGORITHMS)}{hint}")
 
 
-def owners(field: str) -> list[str]:
-    """The algorithms that read `field`, where only some do; [] for a field every algorithm reads."""
-    return [name for name, fields in ALGORITHMS.items() if field in fields.owns]
-
-
-def spoken_list(names: list[str]) -> str:
-    """Names as a sentence lists them: 'a', 'a and b', 'a, b and c'."""
-    return " and ".join(filter(None, [", ".join(names[:-1]), names[-1]])) if names else ""
+owners = algorithms.owners
 
 
 def foreign_field_error(field: str, value, algorithm: str) -> "ConfigError":
@@ -125,25 +67,6 @@ def foreign_fields(algorithm: str) -> list[str]:
     """Fields that other algorithms read and `algorithm` does not, in RunConfig's order."""
     own = set(ALGORITHMS[algorithm].owns)
     return [f for f in field_names() if owners(f) and f not in own]
-QUANTILE_HEADS = ("free", "monotone")
-"""Critic output layers (`networks.QuantileCritic`)."""
-SORT_KERNELS = ("xla", "cuda")
-"""How the free head's quantiles are sorted (`learner.quantile_sort`)."""
-CUDA_SORT_MAX_ROW = 512
-"""Longest row the CUDA sort kernel sorts (32 lanes x 16 keys, `kdac_jax/kernels/csrc/row_sort.cu`)."""
-ACT_WITH = ("auto", "target", "online")
-"""The actor that collects experience (`RunConfig.acting_actor`)."""
-TARGET_KERNELS = ("auto", "xla", "cuda")
-"""How the per-state part of the KL target is computed (`fused_target.resolve`)."""
-TARGET_MLPS = ("xla", "pallas", "pallas_interpret")
-"""How the target critic's Monte-Carlo pass is computed (`kdac.target_critic_pass`)."""
-PALLAS_UNIT_STEP = 16
-"""The Pallas target kernel streams layer 0 in chunks of a width dividing critic_hidden[0] (64, 32
-or 16, `pallas_target.unit_chunk`), or takes it whole up to 64 units."""
-FUSED_TARGET_MAX_ROW = 512
-"""Most quantiles the fused target kernel sorts a row (32 lanes x 16 keys, `csrc/fused_target.cu`)."""
-FUSED_TARGET_MAX_TILE_BYTES = 99 * 1024
-"""Its shared-memory tile of one state's sorted rows, 4 (1 + n) N bytes, fits every GPU from sm_86."""
 
 
 class ConfigError(ValueError):
@@ -165,178 +88,105 @@ def _yaml_load(text: str):
     return yaml.load(text, Loader=_Loader)
 
 
-def _state(default):
-    """A field that defines what a run's saved state means, or that acted only at its start (the
-    warmup, the initial temperature): a resume must not change it, since the change could not take
-    effect and config.yaml would then record what did not run."""
-    return dataclasses.field(default=default, metadata={"state": True})
 
 
 @dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """Every knob of a run, whichever algorithm it trains (`algorithm`): the environment, the
-    networks, the replay and optimiser settings they share, each algorithm's own settings, and the
-    logging, checkpoints and output. Defaults are KDAC's paper's (Tables II and III, ant preset);
-    the acting fields' defaults are each algorithm's own (`ALGORITHMS`), read where the run acts."""
+class SharedFields:
+    """The fields every algorithm reads: the environment, the networks, the replay and optimiser
+    settings, acting, and the logging, checkpoints and output. Defaults are KDAC's paper's (Tables
+    II and III, ant preset); the acting fields' auto defaults are each algorithm's own."""
 
-    algorithm: str = _state("kdac")
-    """The learner: kdac (the paper's), or a baseline of its Section IV (`kdac_jax.algorithms`);
-    each reads the shared fields and its own (`ALGORITHMS`), and a config that sets another
+    algorithm: str = setting(algorithms.DEFAULT_ALGORITHM, state=True)
+    """The learner: kdac (the paper's), or a baseline of its Section IV (the registry,
+    `kdac_jax.algorithms`); each reads the shared fields and its own, and a config that sets another
     algorithm's field is refused."""
-    env: str = _state("ant")
+    env: str = setting("ant", state=True)
     """Environment name: a brax environment (ant, halfcheetah, walker2d, ...), one of the two cheap
     local ones (`point_mass`, a 2-D reaching task; `cartpole`, balancing), or gym:<id> for a
     gymnasium env stepped on the host (gym:HalfCheetah-v5, gym:BipedalWalker-v3...)."""
-    backend: str = _state("mjx")
+    backend: str = setting("mjx", state=True, choices=("mjx", "generalized", "positional", "spring"))
     """Physics backend for brax environments (mjx, generalized, positional, spring)."""
-    num_envs: int = _state(64)
+    num_envs: int = setting(64, state=True, above=0)
     """Environments stepped in parallel."""
-    total_steps: int = 1_000_000
+    total_steps: int = setting(1_000_000, above=0)
     """Environment steps (transitions) of the run, warmup included: T of eq. 23."""
-    episode_length: int | None = _state(None)
+    episode_length: int | None = setting(None, state=True, above=0, none_means="the env's own")
     """Time limit; reaching it truncates (bootstraps), it does not terminate. null (None, the
     default): the env's own, a gym: env's registered limit (gymnasium's max_episode_steps, 1000
     where it registers none) and 1000 for the others (`time_limit`); a preset or flag that sets it
     for a gym: env with another registered limit is announced at the start."""
-    seed: int = _state(0)
+    seed: int = setting(0, state=True)
     """Seed of every random draw of the run."""
-    num_devices: int = 0
+    num_devices: int = setting(0, at_least=0)
     """Local devices to shard environments, replay and each batch across; 0 means all of them."""
-    num_seeds: int = _state(1)
+    num_seeds: int = setting(1, state=True, above=0)
     """Independent agents trained side by side (vmapped) in one program; agent i uses seed + i."""
-    sweep: str = _state("")
+    sweep: str = setting("", state=True)
     """Settings that differ between the agents of one program, each crossed with num_seeds seeds:
     space-separated axes `name=v1,v2`, crossed with each other, or `name/name=v1/v1,v2/v2` for
-    names that change together; names among the algorithm's traced fields (kdac: k_start, k_end,
-    eta; `ALGORITHMS`). E.g. `k_start/k_end=0.1/0.01,0/0`
-    trains KDAC and its no-clip ablation as one program; each setting logs to
-    <run dir>/sweep/<setting>/ as a num_seeds run would."""
+    names that change together; names among the algorithm's traced fields (`--help --algorithm
+    NAME` lists them). E.g. `k_start/k_end=0.1/0.01,0/0` trains KDAC and its no-clip ablation as
+    one program; each setting logs to <run dir>/sweep/<setting>/ as a num_seeds run would."""
 
-    actor_hidden: tuple[int, ...] = _state((256, 256))
+    actor_hidden: tuple[int, ...] = setting((256, 256), state=True)
     """Hidden layer widths of the actor MLP."""
-    critic_hidden: tuple[int, ...] = _state((256, 256))
+    critic_hidden: tuple[int, ...] = setting((256, 256), state=True)
     """Hidden layer widths of the quantile critic MLP."""
-    num_quantiles: int = _state(200)
-    """N, quantile locations output by the critic."""
-    actor_layer_norm: bool = _state(False)
+    actor_layer_norm: bool = setting(False, state=True)
     """LayerNorm before each hidden ReLU of the actor (not in the paper)."""
-    critic_layer_norm: bool = _state(False)
+    critic_layer_norm: bool = setting(False, state=True)
     """LayerNorm before each hidden ReLU of the critic (not in the paper)."""
-    quantile_head: str = _state("free")
-    """Critic output layer: free, N unconstrained outputs sorted wherever eqs. 21-29 index quantiles
-    (the paper), or monotone, theta_1 + cumulative softplus increments, ascending by construction so
-    that no sort is needed (non-crossing quantiles; not in the paper, an option for speed)."""
-    matmul_dtype: str = "float32"
+    matmul_dtype: str = setting("float32", choices=("float32", "bfloat16"))
     """Dtype of every network's matrix products (actor, critic and their targets, any algorithm):
     float32, or bfloat16 with float32 accumulation and result (mixed precision, FastTD3's default;
     not in the paper, an option for speed on GPUs; on a CPU the rounded operands are widened to
     float32 for each product, so it gains nothing there). Parameters, activations and losses stay
     float32, so a resume may switch it."""
 
-    flat_optimizer: bool = _state(False)
+    flat_optimizer: bool = setting(False, state=True)
     """Adam's moments and the Polyak averages of each network over one flat buffer of all its
     parameters (`optax.flatten`), not one per parameter array: fewer, larger kernels on a GPU (an
     option for speed; not in the paper). The same elementwise steps, equal up to float32 rounding
     (XLA fuses them otherwise); the saved optimiser state is laid out otherwise, so a resume keeps it."""
 
-    actor_lr: float = 3e-4
+    actor_lr: float = setting(3e-4, above=0)
     """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
+    critic_lr: float = setting(3e-4, above=0)
     """Adam learning rate of the critic."""
-    batch_size: int = 256
+    batch_size: int = setting(256, above=0)
     """M, transitions per gradient step."""
-    discount: float = 0.99
+    discount: float = setting(0.99, at_least=0, at_most=1)
     """gamma."""
-    target_smoothing: float = 0.005
+    target_smoothing: float = setting(0.005, above=0, at_most=1)
     """xi, Polyak rate of both target networks after every gradient step."""
-    buffer_size: int = _state(1_000_000)
+    buffer_size: int = setting(1_000_000, state=True, above=0)
     """Replay capacity in transitions."""
-    warmup_steps: int = _state(10_000)
+    warmup_steps: int = setting(10_000, state=True, at_least=0)
     """Transitions collected with uniform random actions before the first gradient step."""
-    update_ratio: float = 1.0
+    update_ratio: float = setting(1.0, above=0)
     """Gradient steps per collected transition; update_ratio * num_envs must be a whole number
     (the gradient steps per vectorised env step)."""
 
-    eta: float = 1.0
-    """Boltzmann softmax temperature of eq. 27 (KL regularisation strength)."""
-    k_start: float = 0.1
-    """Fraction of quantiles clipped at the start (eq. 23)."""
-    k_end: float = 0.01
-    """Fraction of quantiles clipped after the decay (eq. 23)."""
-    k_decay: float = 0.4
-    """d_decay: fraction of total_steps over which K decays (eq. 23)."""
-    mc_samples: int = 50
-    """n, Monte-Carlo actions sampled around a and a' (eq. 26)."""
-    mc_noise_mean: float = 0.0
-    """mu of the Monte-Carlo action noise (eq. 26)."""
-    mc_noise_std: float = 0.1
-    """sigma of the Monte-Carlo action noise (eq. 26)."""
-    mc_clip_actions: bool = True
-    """Clip Monte-Carlo actions to the action bounds [-1, 1]."""
-    sort_kernel: str = "xla"
-    """How the free head's quantiles are sorted (eqs. 21-29): xla (jnp.sort, any backend) or cuda, a
-    CUDA kernel of this package that sorts one row per warp (`kdac_jax.kernels.cuda_sort`; CUDA GPUs only,
-    built with nvcc on first use). The order and values of jnp.sort (bench/sort_kernel.py checks
-    them on the GPU); a resume may switch it."""
-    target_kernel: str = "auto"
-    """How the per-state part of the KL target (eqs. 25, 27: each state's 1 + n rows sorted, the
-    Boltzmann softmax over the n sampled rows per sorted index) is computed: xla (any backend), cuda,
-    one fused kernel of this package (`kdac_jax.kernels.fused_target`; one CUDA GPU, built with nvcc on first
-    use; needs kl_regularization), or auto: cuda where it can run (one CUDA GPU, nvcc or a cached
-    build, the kernel's sizes), else xla. Same values as xla up to the order of the softmax's sums
-    (bench/fused_target.py checks them on the GPU; docs/BENCHMARKS.md has the speed); a resume may
-    switch it."""
-    target_mlp: str = "xla"
-    """How the target critic's Monte-Carlo pass (eqs. 25-27: 2B states x (1 + n) actions) is
-    computed: xla (the Flax critic, its first layer's state half once per state; any backend), or
-    pallas, one Pallas kernel of this package that keeps each tile's activations on chip
-    (`kdac_jax.kernels.pallas_target`; one CUDA GPU; needs kl_regularization, a critic of two hidden
-    layers without LayerNorm, critic_hidden[0] <= 64 or a multiple of 16); pallas_interpret runs that
-    kernel in Pallas's interpreter on any backend (slow: for tests and debugging). Products in
-    bfloat16 where target_dtype or matmul_dtype is bfloat16, else float32 (TF32 on tensor cores);
-    equal to xla within float rounding; a resume may switch it."""
-    target_dtype: str = "float32"
-    """Matmul dtype of the target critic's Monte-Carlo pass (eqs. 25-27), float32 or bfloat16; its
-    quantiles are sorted and soft-maxed in float32 either way (docs/BENCHMARKS.md has the trade-off)."""
-    kl_regularization: bool = True
-    """False gives the "no KL" ablation: target r + gamma (1 - d) sorted theta(s', a')."""
-    huber_kappa: float = 1.0
-    """kappa of the Huber loss (eq. 17)."""
-    explore_noise: float | None = None
+    explore_noise: float | None = setting(None, at_least=0, auto=0.1, none_means="the algorithm's")
     """Std of Gaussian noise added to the acting actor's action; null (None, the default): the
-    algorithm's, none for kdac (the paper adds none), 0.1 for ddpg, td3 and sdpg (the paper's
-    Table II); sac and tqc explore by sampling their policy and take none."""
-    act_with: str = "auto"
+    algorithm's own (`--help --algorithm NAME` shows it): none for KDAC (the paper adds none), 0.1
+    for an algorithm that declares none (the paper's Table II); an algorithm that explores by
+    sampling its policy takes none."""
+    act_with: str = setting("auto", choices=("auto", "target", "online"), auto="online")
     """Actor that collects experience: target, pi(s; phi-) as in the paper's Algorithm 1, online,
-    pi(s; phi) as in DDPG and TD3, or auto (the default): the algorithm's, target for kdac, online
-    for the others."""
-    policy_noise: float = 0.2
-    """TD3: std of the target policy smoothing noise added to pi(s'; phi-) (Fujimoto et al. 2018)."""
-    noise_clip: float = 0.5
-    """TD3: the smoothing noise is clipped to [-noise_clip, noise_clip]."""
-    policy_delay: int = 2
-    """TD3: critic steps per actor and target-network step."""
-    init_alpha: float = _state(1.0)
-    """SAC, TQC: initial entropy temperature alpha, then learned towards the entropy -|A|."""
-    alpha_lr: float = 3e-4
-    """SAC, TQC: Adam learning rate of log alpha."""
-    num_critics: int = _state(5)
-    """TQC: critics of num_quantiles atoms each, pooled into one target (Kuznetsov et al. 2020)."""
-    drop_share: float = 0.08
-    """TQC: share of each critic's atoms dropped from the top of the pooled, sorted target: d / N
-    with d = round(drop_share x num_quantiles) per critic (TQC's own 2 of 25 is 0.08)."""
-
-    log_every: int = 10_000
+    pi(s; phi) as in DDPG and TD3, or auto (the default): the algorithm's own, target for KDAC,
+    online for an algorithm that declares none."""
+    log_every: int = setting(10_000, above=0)
     """Environment steps per jitted training chunk; metrics are logged once per chunk."""
-    eval_every: int = 50_000
+    eval_every: int = setting(50_000, above=0)
     """Environment steps between deterministic evaluations (rounded to whole chunks)."""
-    eval_episodes: int = 10
+    eval_episodes: int = setting(10, above=0)
     """Episodes per evaluation, run in parallel."""
-    checkpoint_every: int = 100_000
+    checkpoint_every: int = setting(100_000, above=0)
     """Environment steps between checkpoints (rounded to whole chunks); one is also saved at the end."""
-    keep_checkpoints: int = 3
+    keep_checkpoints: int = setting(3, above=0)
     """Newest checkpoints kept on disk."""
-    checkpoint_buffer: bool = _state(True)
+    checkpoint_buffer: bool = setting(True, state=True)
     """Include the replay buffer in checkpoints (needed for an exact resume)."""
     compilation_cache_dir: str = ""
     """Folder for JAX's persistent compilation cache: a later run of the same shapes and settings
@@ -349,9 +199,20 @@ class RunConfig:
     """Weights & Biases project to log every record to as well (needs the `wandb` extra); a
     resumed run continues the same W&B run; empty: off."""
 
+
+
+def algorithm_default(algorithm: str, field: str):
+    """What an auto field (`act_with`, `explore_noise`) left at auto means for `algorithm`: its
+    declared default, else the field's own (`setting(auto=...)`)."""
+    return ALGORITHMS[algorithm].defaults.get(field, SharedFields.__dataclass_fields__[field].metadata["auto"])
+
+
+class _RunConfigMethods:
+    """What a run derives from its config (step counts, sweep settings, acting) and its validation."""
+
     @property
     def sweepable(self) -> tuple[str, ...]:
-        """The fields this run's learner takes traced (`ALGORITHMS`), which a sweep may vary."""
+        """The fields this run's learner takes traced (its declaration's), which a sweep may vary."""
         return ALGORITHMS[self.algorithm].traced if self.algorithm in ALGORITHMS else ()
 
     @property
@@ -426,19 +287,15 @@ class RunConfig:
         return settings
 
     @property
-    def monotone_head(self) -> bool:
-        """Whether the critic's quantiles come ascending by construction (no sort needed)."""
-        return self.quantile_head == "monotone"
-
-    @property
     def acting_actor(self) -> str:
         """The actor that collects experience: `act_with`, auto resolved for the algorithm."""
-        return ALGORITHMS[self.algorithm].act_with if self.act_with == "auto" else self.act_with
+        return self.act_with if self.act_with != "auto" else algorithm_default(self.algorithm, "act_with")
 
     @property
     def acting_noise(self) -> float:
         """The acting noise std: `explore_noise`, None resolved for the algorithm."""
-        return ALGORITHMS[self.algorithm].explore_noise if self.explore_noise is None else self.explore_noise
+        return (self.explore_noise if self.explore_noise is not None
+                else algorithm_default(self.algorithm, "explore_noise"))
 
     @property
     def is_sweep(self) -> bool:
@@ -459,17 +316,6 @@ class RunConfig:
         setting m // num_seeds, and trains as the single run of `member_configs()[m]` would."""
         return [dataclasses.replace(self.setting_config(setting), num_seeds=1, seed=self.seed + i)
                 for setting in self.sweep_settings() for i in range(self.num_seeds)]
-
-    def unclipped_from(self) -> float | None:
-        """The fraction of the run from which eq. 23 gives K = 0 although k_end > 0, because
-        floor(k x N) < 1 (e.g. the ant preset's k_end 0.01 with N = 25); None when it never does."""
-        n, k_start, k_end = self.num_quantiles, self.k_start, self.k_end
-        if k_end == 0 or k_end * n >= 1:
-            return None
-        if k_start * n < 1:
-            return 0.0
-        fraction = (k_start - 1 / n) / (k_start - k_end) * self.k_decay
-        return fraction if fraction < 1 else None
 
     def chunk_lengths(self, env_steps: int) -> list[int]:
         """Vectorised steps of each chunk still to run from `env_steps` on: first the rest of a
@@ -546,22 +392,6 @@ class RunConfig:
             if getattr(self, field) != RunConfig.__dataclass_fields__[field].default:
                 raise foreign_field_error(field, getattr(self, field), self.algorithm)
 
-        for field in (f.name for f in dataclasses.fields(self)):
-            value = getattr(self, field)
-            need(not isinstance(value, float) or math.isfinite(value), field, "must be finite")
-            need(not isinstance(value, float) or abs(value) <= FLOAT32_MAX, field,
-                 "must be finite in float32 (|value| <= 3.4e38), the dtype it is computed in")
-            # 1e-50 is 0 in float32: a "> 0" check made in float64 would pass it, then it is 0
-            need(not isinstance(value, float) or value == 0 or abs(value) >= FLOAT32_TINY, field,
-                 ("must be at least 1.2e-38" if field in POSITIVE_FLOATS else
-                  "must be 0 or at least 1.2e-38 in magnitude")
-                 + " (smaller is 0 or subnormal in float32, the dtype it is computed in)")
-        for field in ("num_envs", "total_steps", "episode_length", "num_quantiles", "batch_size",
-                      "buffer_size", "mc_samples", "log_every", "eval_every", "eval_episodes",
-                      "checkpoint_every", "keep_checkpoints", "num_seeds"):
-            need(getattr(self, field) is None or getattr(self, field) > 0, field,
-                 "must be a positive integer")
-        need(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
         # the step counters and buffer indices are int32 on the device: refuse what would wrap
         step_limit = INT32_MAX - self.log_every - self.num_envs
         need(self.total_steps <= step_limit, "total_steps",
@@ -570,41 +400,30 @@ class RunConfig:
              f"must be <= {INT32_MAX - self.num_envs:,} (int32 buffer indices)")
         need(-INT32_MAX <= self.seed <= INT32_MAX - self.num_seeds, "seed",
              f"must be in [{-INT32_MAX:,}, {INT32_MAX - self.num_seeds:,}] (seed + num_seeds is an int32)")
-        for field in (f.name for f in dataclasses.fields(self)):  # e.g. policy_delay, episode_length
-            value = getattr(self, field)
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            need(not isinstance(value, float) or math.isfinite(value), field.name, "must be finite")
+            need(not isinstance(value, float) or abs(value) <= FLOAT32_MAX, field.name,
+                 "must be finite in float32 (|value| <= 3.4e38), the dtype it is computed in")
+            # 1e-50 is 0 in float32: a "> 0" check made in float64 would pass it, then it is 0
+            need(not isinstance(value, float) or value == 0 or abs(value) >= FLOAT32_TINY, field.name,
+                 ("must be at least 1.2e-38" if is_positive(field) else
+                  "must be 0 or at least 1.2e-38 in magnitude")
+                 + " (smaller is 0 or subnormal in float32, the dtype it is computed in)")
             need(not isinstance(value, int) or isinstance(value, bool) or abs(value) <= INT32_MAX,
-                 field, f"must be <= {INT32_MAX:,} in magnitude (it reaches the device as an int32)")
-        need(self.num_devices >= 0, "num_devices", "must be >= 0 (0 means all local devices)")
+                 field.name, f"must be <= {INT32_MAX:,} in magnitude (it reaches the device as an int32)")
+            allowed = range_error(field, value)
+            need(allowed is None, field.name, allowed)
         need(all(w > 0 for w in self.actor_hidden) and self.actor_hidden, "actor_hidden",
              "must be a non-empty list of positive widths")
         need(all(w > 0 for w in self.critic_hidden) and self.critic_hidden, "critic_hidden",
              "must be a non-empty list of positive widths")
-        for field in [f for f in POSITIVE_FLOATS if f not in ("target_smoothing", "update_ratio")]:
-            need(getattr(self, field) > 0, field, "must be > 0")
-        need(0.0 <= self.discount <= 1.0, "discount", "must be in [0, 1]")
-        need(0.0 < self.target_smoothing <= 1.0, "target_smoothing", "must be in (0, 1]")
-        need(0.0 <= self.k_start < 1.0, "k_start", "must be in [0, 1)")
-        need(0.0 <= self.k_end < 1.0, "k_end", "must be in [0, 1)")
-        need(self.k_end <= self.k_start, "k_end", f"must be <= k_start={self.k_start}")
-        need(self.mc_noise_std >= 0, "mc_noise_std", "must be >= 0")
-        need(self.explore_noise is None or self.explore_noise >= 0, "explore_noise",
-             "must be >= 0 (or null: the algorithm's)")
-        need(self.act_with in ACT_WITH, "act_with", f"must be {', '.join(ACT_WITH[:-1])} or {ACT_WITH[-1]}")
-        need(self.policy_noise >= 0, "policy_noise", "must be >= 0")
-        need(self.noise_clip >= 0, "noise_clip", "must be >= 0")
-        need(self.policy_delay >= 1, "policy_delay", "must be a positive integer")
-        need(self.num_critics >= 1, "num_critics", "must be a positive integer")
-        need(0.0 <= self.drop_share < 1.0, "drop_share", "must be in [0, 1)")
-        for check in ALGORITHMS[self.algorithm].checks:
-            failed = check(self)
-            if failed:
-                need(False, *failed)
-        if ALGORITHMS[self.algorithm].samples_actions:  # a stochastic actor explores by sampling
+        declared = ALGORITHMS[self.algorithm]
+        if declared.samples_actions:  # a stochastic actor explores by sampling
             need(self.acting_actor == "online", "act_with",
                  f"must be online or auto for algorithm={self.algorithm} (it has no target actor)")
             need(self.acting_noise == 0, "explore_noise",
                  f"must be 0 for algorithm={self.algorithm}, which explores by sampling its policy")
-        need(self.update_ratio > 0, "update_ratio", "must be > 0")
         need(abs(self.update_ratio * self.num_envs - self.updates_per_env_step) < 1e-9
              and self.updates_per_env_step >= 1, "update_ratio",
              f"update_ratio * num_envs (num_envs={self.num_envs}) must be a whole number >= 1"
@@ -623,68 +442,52 @@ class RunConfig:
                                         and "\\" not in self.run_name and "\0" not in self.run_name),
              "run_name", "must be one plain folder name (no '/', '\\', '.' or '..'; empty for "
              "<algorithm>-<env>-s<seed>-<time>)")
-        need(self.backend in ("mjx", "generalized", "positional", "spring"), "backend",
-             "must be one of mjx, generalized, positional, spring")
         if self.host_env:  # one agent on the default device
             need(self.num_seeds == 1, "num_seeds", "must be 1 for a gym: environment")
             need(self.num_devices in (0, 1), "num_devices", "must be 0 or 1 for a gym: environment")
         cache = pathlib.Path(self.compilation_cache_dir)
         need(not self.compilation_cache_dir or not cache.exists() or cache.is_dir(),
              "compilation_cache_dir", "must be a directory, or a path where one can be made")
-        need(self.quantile_head in QUANTILE_HEADS, "quantile_head",
-             f"must be one of {', '.join(QUANTILE_HEADS)}")
-        need(self.sort_kernel in SORT_KERNELS, "sort_kernel", f"must be one of {', '.join(SORT_KERNELS)}")
-        if self.sort_kernel == "cuda":
-            need(self.num_quantiles <= CUDA_SORT_MAX_ROW, "num_quantiles",
-                 f"must be <= {CUDA_SORT_MAX_ROW} with sort_kernel=cuda (the kernel's longest row)")
-            need(not self.monotone_head, "sort_kernel",
-                 "must be xla with quantile_head=monotone, whose quantiles need no sort")
-        need(self.target_kernel in TARGET_KERNELS, "target_kernel",
-             f"must be one of {', '.join(TARGET_KERNELS)}")
-        if self.target_kernel == "cuda":
-            need(self.kl_regularization, "target_kernel",
-                 "must be xla with kl_regularization false, whose target has no Boltzmann softmax")
-            need(self.num_quantiles <= FUSED_TARGET_MAX_ROW, "num_quantiles",
-                 f"must be <= {FUSED_TARGET_MAX_ROW} with target_kernel=cuda (the kernel's longest row)")
-            tile = 4 * (1 + self.mc_samples) * self.num_quantiles
-            need(tile <= FUSED_TARGET_MAX_TILE_BYTES, "mc_samples",
-                 f"must keep 4 (1 + mc_samples) num_quantiles <= {FUSED_TARGET_MAX_TILE_BYTES} bytes "
-                 f"with target_kernel=cuda (one state's rows in shared memory; here {tile})")
-        need(self.target_mlp in TARGET_MLPS, "target_mlp", f"must be one of {', '.join(TARGET_MLPS)}")
-        if self.target_mlp != "xla":
-            need(self.kl_regularization, "target_mlp",
-                 "must be xla with kl_regularization false, which has no Monte-Carlo pass")
-            need(not self.critic_layer_norm, "target_mlp",
-                 "must be xla with critic_layer_norm true (the kernel has no LayerNorm)")
-            need(len(self.critic_hidden) == 2, "target_mlp",
-                 f"must be xla for critic_hidden={list(self.critic_hidden)}: the kernel takes two "
-                 "hidden layers")
-            need(self.critic_hidden[0] <= 64 or self.critic_hidden[0] % PALLAS_UNIT_STEP == 0,
-                 "critic_hidden", f"must have a first width <= 64 or a multiple of {PALLAS_UNIT_STEP} "
-                 f"with target_mlp={self.target_mlp} (the kernel streams it in such chunks)")
-        need(self.target_dtype in ("float32", "bfloat16"), "target_dtype",
-             "must be float32 or bfloat16")
-        need(self.matmul_dtype in ("float32", "bfloat16"), "matmul_dtype",
-             "must be float32 or bfloat16")
         need(not self.wandb_project or importlib.util.find_spec("wandb") is not None,
              "wandb_project", "needs the wandb package: pip install -e '.[wandb]' (or leave it empty)")
         if self.is_sweep:
             self._validate_sweep()
+        for check in declared.checks:  # the algorithm's own, after the shared fields are known good
+            failed = check(self)
+            if failed:
+                need(False, *failed)
         return self
 
     def _validate_sweep(self) -> None:
         settings = self.sweep_settings()
         if self.host_env:
             raise ConfigError(f"sweep={self.sweep!r} is invalid: must be empty for a gym: environment")
-        if not self.kl_regularization and any("eta" in s for s in settings):
-            raise ConfigError(f"sweep={self.sweep!r} is invalid: eta has no effect with "
-                              "kl_regularization false")
         for setting in settings:
             try:
                 self.setting_config(setting).validate()
             except ConfigError as err:
                 raise ConfigError(f"sweep={self.sweep!r} is invalid: its setting "
                                   f"{setting_label(setting)} gives {err}") from None
+
+
+
+def _compose() -> type:
+    """RunConfig: the shared fields, then each registered algorithm's in registry order (a field
+    that several algorithms declare comes once, where its first owner puts it)."""
+    classes = algorithms.declared_fields()
+    leaves = [c for c in classes if not any(other is not c and issubclass(other, c) for other in classes)]
+    composed = dataclasses.make_dataclass("RunConfig", [], bases=(_RunConfigMethods, *reversed(leaves), SharedFields),
+                                          frozen=True)
+    composed.__module__ = __name__
+    composed.__doc__ = """Every knob of a run, whichever algorithm it trains (`algorithm`): the fields every
+    algorithm reads (`SharedFields`) and each algorithm's own (declared in its settings module,
+    `kdac_jax.algorithms`); a config that sets another algorithm's field is refused. Flat: `--eta`,
+    `RunConfig(eta=2.0)`, `config.eta`."""
+    return composed
+
+
+RunConfig = _compose()
+
 
 
 def _whole_updates_hint(update_ratio: float, num_envs: int) -> str:
@@ -751,7 +554,7 @@ def _type_name(hint) -> str:
 
 
 def state_fields() -> tuple[str, ...]:
-    """The fields a resume must keep (declared with `_state`): env, shapes, seeds, buffer..."""
+    """The fields a resume must keep (declared with `setting(state=True)`): env, shapes, seeds, buffer..."""
     return tuple(f.name for f in dataclasses.fields(RunConfig) if f.metadata.get("state"))
 
 
@@ -759,15 +562,15 @@ def field_names() -> list[str]:
     return [f.name for f in dataclasses.fields(RunConfig)]
 
 
-def field_docs() -> dict[str, str]:
-    """Field name -> the docstring under it in this file (used for `--help`)."""
-    tree = ast.parse(inspect.getsource(RunConfig))
-    body = tree.body[0].body
-    docs = {}
-    for node, nxt in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
+def field_docs(algorithm: str | None = None) -> dict[str, str]:
+    """Field name -> the docstring under its declaration (used for `--help`): `algorithm`'s own for
+    its fields, else the first declaring algorithm's."""
+    docs = declared_docs(SharedFields)
+    for settings in ALGORITHMS.values():
+        if settings.fields is not None:
+            docs = {**declared_docs(settings.fields), **docs}
+    if algorithm in ALGORITHMS and ALGORITHMS[algorithm].fields is not None:
+        docs.update(declared_docs(ALGORITHMS[algorithm].fields))
     return docs
 
 

@@ -41,7 +41,7 @@ class Learner:
     - `update(state, batch, key, step, hparams) -> (state, metrics)`: one gradient step (the
       trainers scan over it); `step` (a `Step`) says where it is in the run, for schedules (eq.
       23's K, TD3's delay), `hparams` one agent's traced hyperparameters, a dict of float32 scalars
-      named in `config.ALGORITHMS`;
+      named in its declaration's `traced`;
     - `act(state, obs, key) -> action`: the action that collects experience (with its exploration);
     - `policy(actor_params, obs) -> action`: the deterministic policy (evaluation, notebooks);
     - `value(state, obs, action, env_steps, hparams) -> [B]`: the learner's own estimate of

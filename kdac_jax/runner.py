@@ -131,7 +131,7 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)
-    for line in algorithms.of(config).start_notes(config):
+    for line in algorithms.start_notes(config):
         _say(line)
     carry = trainer.init(initial_key(config))
     if resume and checkpoint.latest_step(run_dir) is None:
@@ -410,7 +410,7 @@ def _warn_about(config) -> None:
     if config.episode_length is not None and registered not in (None, config.episode_length):
         _say(f"episode_length={config.episode_length} replaces {config.env}'s registered time limit "
              f"of {registered} steps (leave it out, or pass --episode_length null, for the env's own)")
-    for line in algorithms.of(config).start_warnings(config):
+    for line in algorithms.start_warnings(config):
         _say(line)
 
 

@@ -106,7 +106,7 @@ def test_an_algorithms_acting_defaults_hold_however_the_config_is_made(algorithm
     """Flags/YAML (make_config), the dataclass itself and dataclasses.replace from another
     algorithm's config all act as the algorithm does (KDAC: its target actor, no noise; DDPG, TD3,
     SDPG: the online actor with N(0, 0.1); SAC, TQC: sampling), and act as the explicit settings."""
-    expected = (ALGORITHMS[algorithm].act_with, ALGORITHMS[algorithm].explore_noise)
+    expected = (config_lib.algorithm_default(algorithm, "act_with"), config_lib.algorithm_default(algorithm, "explore_noise"))
     assert expected == {"kdac": ("target", 0.0), "sac": ("online", 0.0),
                         "tqc": ("online", 0.0)}.get(algorithm, ("online", 0.1))
     made = [make_config(tiny({"algorithm": algorithm})), RunConfig(**tiny({"algorithm": algorithm})).validate(),

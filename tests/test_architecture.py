@@ -5,10 +5,12 @@ import ast
 import pathlib
 
 PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
-ORDER = ["files", "config", "kernels", "kernels.cuda_ffi", "kernels.cuda_sort", "kernels.fused_target",
+ORDER = ["files", "settings", "algorithms.kdac_settings", "algorithms.td3_settings",
+         "algorithms.sac_settings", "algorithms.tqc_settings", "algorithms.sdpg_settings", "algorithms",
+         "config", "kernels", "kernels.cuda_ffi", "kernels.cuda_sort", "kernels.fused_target",
          "kernels.pallas_target", "losses",
          "networks", "replay_buffer", "host_envs", "envs", "learner", "algorithms.kdac",
-         "algorithms.td3", "algorithms.sac", "algorithms.tqc", "algorithms.sdpg", "algorithms",
+         "algorithms.td3", "algorithms.sac", "algorithms.tqc", "algorithms.sdpg",
          "evaluation", "sharding", "agent", "host_trainer", "mjx_trainer", "trainer", "checkpoint",
          "metrics_log", "run_dir", "records", "pacing", "runner", "api", "evaluate", "cli", "plots", "__init__"]
 """Modules by their dotted name inside kdac_jax; a subpackage's own name is its __init__."""

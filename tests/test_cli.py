@@ -9,7 +9,8 @@ import pytest
 import yaml
 
 from kdac_jax import cli
-from kdac_jax.config import field_names
+from kdac_jax.algorithms import ALGORITHMS
+from kdac_jax.config import field_names, owners
 
 from conftest import cli_flags
 
@@ -38,13 +39,16 @@ def test_help_documents_every_flag():
     positions = [proc.stdout.index(f"\n{title}:\n") for title in titles]
     assert positions == sorted(positions)  # every group, in order
     body = proc.stdout[proc.stdout.index("\noptions:\n"):]  # past the usage line
-    assert body.index("\nnetworks:\n") < body.index("--num_quantiles INT") < \
-        body.index("\noptimisation and replay:\n")
+    first_owners = {owners(name)[0] for name in field_names() if owners(name)}  # sdpg's are all shown before
+    owned = [f"\n{settings.title}:\n" for name, settings in ALGORITHMS.items() if name in first_owners]
+    assert body.index(f"\n{titles[-1]}:\n") < min(body.index(title) for title in owned)  # their own fields last,
+    assert [body.index(title) for title in owned] == sorted(body.index(title) for title in owned)
+    assert body.index(owned[0]) < body.index("--num_quantiles INT") < body.index(owned[1])  # first owner's
     assert "--actor_lr FLOAT" in proc.stdout and "--act_with {auto,target,online}" in proc.stdout
     assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
     assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
     assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
-    assert "(default 1.0; ant preset: 1.0; read by kdac)" in " ".join(proc.stdout.split())  # the default env's
+    assert "(default 1.0; ant preset: 1.0; read by kdac; a --sweep may vary it)" in text  # the default env's
 
 
 def test_help_shows_the_chosen_envs_preset_values_and_every_local_env():

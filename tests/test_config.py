@@ -55,8 +55,8 @@ BAD = [
     ({"eta": "big"}, "eta='big' has the wrong type: expected float"),
     ({"actor_hidden": (0, 4)}, "actor_hidden"),
     ({"warmup_steps": 5000}, "warmup_steps=5000 is invalid: must be < total_steps=4000"),
-    ({"target_dtype": "float16"}, "target_dtype='float16' is invalid: must be float32 or bfloat16"),
-    ({"matmul_dtype": "float16"}, "matmul_dtype='float16' is invalid: must be float32 or bfloat16"),
+    ({"target_dtype": "float16"}, "target_dtype='float16' is invalid: must be one of float32, bfloat16"),
+    ({"matmul_dtype": "float16"}, "matmul_dtype='float16' is invalid: must be one of float32, bfloat16"),
     ({"quantile_head": "sorted"}, "quantile_head='sorted' is invalid: must be one of free, monotone"),
     ({"sort_kernel": "cuda", "num_quantiles": 600},
      "num_quantiles=600 is invalid: must be <= 512 with sort_kernel=cuda"),
@@ -64,7 +64,7 @@ BAD = [
      "sort_kernel='cuda' is invalid: must be xla with quantile_head=monotone"),
     ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
     ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
-    ({"act_with": "both"}, "act_with='both' is invalid: must be auto, target or online"),
+    ({"act_with": "both"}, "act_with='both' is invalid: must be one of auto, target, online"),
     ({"explore_noise": "some"}, "explore_noise='some' has the wrong type: expected float or null"),
     ({"explore_noise": -0.1}, r"explore_noise=-0.1 is invalid: must be >= 0 \(or null: the algorithm's\)"),
     ({"total_steps": 3_000_000_000}, "total_steps=3000000000 is invalid: must be <= 2,147,483,443"),
@@ -112,15 +112,16 @@ def test_config_is_frozen():
 
 def test_unclipped_from_is_where_eq_23_reaches_zero():
     from kdac_jax import losses
+    from kdac_jax.algorithms.kdac_settings import unclipped_from
 
     config = tiny_config(num_quantiles=25, k_start=0.1, k_end=0.01, k_decay=0.4, total_steps=100_000)
-    start = config.unclipped_from()
+    start = unclipped_from(config)
     assert abs(start - 0.6 / 0.9 * 0.4) < 1e-9  # about 27 % of the run
     k = lambda t: int(losses.num_clipped_quantiles(t, 100_000, 25, 0.1, 0.01, 0.4))
     assert k(int(start * 100_000) - 100) == 1 and k(int(start * 100_000) + 100) == 0
-    assert tiny_config(num_quantiles=200, k_start=0.1, k_end=0.01).unclipped_from() is None
-    assert tiny_config(num_quantiles=4, k_start=0.1, k_end=0.01).unclipped_from() == 0.0
-    assert tiny_config(num_quantiles=25, k_start=0.1, k_end=0.0).unclipped_from() is None
+    assert unclipped_from(tiny_config(num_quantiles=200, k_start=0.1, k_end=0.01)) is None
+    assert unclipped_from(tiny_config(num_quantiles=4, k_start=0.1, k_end=0.01)) == 0.0
+    assert unclipped_from(tiny_config(num_quantiles=25, k_start=0.1, k_end=0.0)) is None
 
 
 @pytest.mark.parametrize("text", ["exp #3", "null", "~", "2024", "yes", "[a]"])
@@ -142,8 +143,10 @@ def test_sweep_settings_never_share_a_folder():
 
 def test_the_demo_preset_clips_a_quantile_all_run_long():
     """The point_mass demo's own preset never hits K = 0 (no 'clips no quantile' warning)."""
+    from kdac_jax.algorithms.kdac_settings import unclipped_from
+
     config = make_config({"env": "point_mass"})
-    assert config.unclipped_from() is None and int(config.k_end * config.num_quantiles) >= 1
+    assert unclipped_from(config) is None and int(config.k_end * config.num_quantiles) >= 1
 
 
 def test_an_algorithms_acting_defaults_and_refusals():

@@ -1,58 +1,116 @@
-"""The algorithms a run may train (`config.algorithm`), by name: the one place the trainers,
-checkpoints and start checks pick a learner, and ask what is particular to it."""
+"""The one registry of the algorithms a run may train (`config.algorithm`): each algorithm's
+declaration (`settings.AlgorithmSettings`, from its settings module), by name. The config builds
+its fields, flags, defaults and checks from it; the trainers, checkpoints and start checks pick a
+learner here. Learner modules are imported only when a learner or a hook is first asked for, so
+that the config can read every declaration without importing jax."""
 
 import dataclasses
-from typing import Callable
+import importlib
 
-from kdac_jax.algorithms import kdac, sac, sdpg, td3, tqc
+from kdac_jax.algorithms import kdac_settings, sac_settings, sdpg_settings, td3_settings, tqc_settings
+from kdac_jax.settings import AlgorithmSettings
 
-
-def _none(config) -> list:
-    return []
-
-
-@dataclasses.dataclass(frozen=True)
-class Algorithm:
-    """What one algorithm's module offers.
-
-    - `make_learner(config, obs_size, action_size) -> learner.Learner`;
-    - `make_policy(config, action_size) -> learner.Policy`: its deterministic policy alone (what
-      `checkpoint.load_policy` restores in a notebook);
-    - `start_warnings(config)`, `start_notes(config)`: lines a run says before it starts;
-    - `cuda_kernels(config) -> {field: kernel module}`: the CUDA kernels its settings ask for,
-      checked (and built) before anything is compiled;
-    - `size_fields`: its own fields that size the update's arrays beside the shared ones (batch,
-      networks), which an out-of-memory message names.
-    """
-
-    make_learner: Callable
-    make_policy: Callable
-    start_warnings: Callable = _none
-    start_notes: Callable = _none
-    cuda_kernels: Callable = lambda config: {}
-    size_fields: tuple[str, ...] = ()
+ALGORITHMS: dict[str, AlgorithmSettings] = {}
+"""Name -> declaration, in registration order (the order of --help and of every table)."""
+DEFAULT_ALGORITHM = kdac_settings.SETTINGS.name
+"""The algorithm of a config that names none: the paper's."""
+AUTO_FIELDS = ("act_with", "explore_noise")
+"""The shared fields whose auto default an algorithm may give its own value (`defaults`)."""
+_composed: set[str] = set()
+"""The fields the config's RunConfig was composed of, once it is (`declared_fields`)."""
 
 
-ALGORITHMS = {
-    "kdac": Algorithm(kdac.make_learner, kdac.make_policy, kdac.start_warnings, kdac.start_notes,
-                      kdac.cuda_kernels, ("num_quantiles", "mc_samples")),
-    "ddpg": Algorithm(td3.make_ddpg_learner, td3.make_policy),
-    "td3": Algorithm(td3.make_td3_learner, td3.make_policy),
-    "sac": Algorithm(sac.make_learner, sac.make_policy),
-    "tqc": Algorithm(tqc.make_learner, tqc.make_policy, size_fields=("num_critics", "num_quantiles")),
-    "sdpg": Algorithm(sdpg.make_learner, sdpg.make_policy, size_fields=("num_quantiles",)),
-}
-"""Name -> algorithm; `config.ALGORITHMS` names the same ones with their traced fields."""
+def register(settings: AlgorithmSettings) -> AlgorithmSettings:
+    """Adds an algorithm. Its own fields must be declared alike (type, default, checks) by every
+    algorithm that declares them; once the config is built (importing `kdac_jax.config` builds it)
+    an algorithm may only declare fields that some registered algorithm declared before: a new
+    field is a new RunConfig field, so its algorithm is registered here, in this module."""
+    name = settings.name
+    if not isinstance(name, str) or not name.isidentifier() or name != name.lower():
+        raise ValueError(f"algorithm name {name!r} is invalid: must be a lower-case identifier")
+    if name in ALGORITHMS:
+        raise ValueError(f"algorithm {name!r} is registered already")
+    wrong = sorted(set(settings.defaults) - set(AUTO_FIELDS))
+    if wrong:
+        raise ValueError(f"algorithm {name!r} gives defaults for {wrong}: only {', '.join(AUTO_FIELDS)} "
+                         "have an algorithm's default")
+    if settings.fields is not None and not (dataclasses.is_dataclass(settings.fields)
+                                            and settings.fields.__dataclass_params__.frozen):
+        raise ValueError(f"algorithm {name!r}: its fields must be a frozen dataclass")
+    known = {f.name: f for other in ALGORITHMS.values() if other.fields for f in dataclasses.fields(other.fields)}
+    for field in dataclasses.fields(settings.fields) if settings.fields else ():
+        if field.name in known and not _alike(field, known[field.name]):
+            raise ValueError(f"algorithm {name!r} declares {field.name} otherwise than "
+                             f"{owners(field.name)[0]} does (type, default and checks must agree)")
+        if _composed and field.name not in _composed:
+            raise ValueError(f"algorithm {name!r} declares {field.name}, which is not a RunConfig "
+                             "field: an algorithm with new fields is registered in kdac_jax/algorithms/"
+                             "__init__.py, before the config is built")
+    unknown = [f for f in (*settings.traced, *settings.size_fields) if f not in settings.owns]
+    if unknown:
+        raise ValueError(f"algorithm {name!r}: traced and size fields {unknown} are not its own fields")
+    ALGORITHMS[name] = settings
+    return settings
 
 
-def of(config) -> Algorithm:
-    """The run's algorithm (`config.algorithm`, validated against `config.ALGORITHMS`)."""
+def unregister(name: str) -> None:
+    """Removes an algorithm added at run time (a test's)."""
+    del ALGORITHMS[name]
+
+
+def _alike(a: dataclasses.Field, b: dataclasses.Field) -> bool:
+    return a.type == b.type and a.default == b.default and dict(a.metadata) == dict(b.metadata)
+
+
+def declared_fields() -> list[type]:
+    """The field classes of every registered algorithm, in order (each once); from this call on,
+    the fields are RunConfig's and an algorithm registered later may declare no new one."""
+    classes = []
+    for settings in ALGORITHMS.values():
+        if settings.fields is not None and settings.fields not in classes:
+            classes.append(settings.fields)
+    _composed.update(f.name for cls in classes for f in dataclasses.fields(cls))
+    return classes
+
+
+def owners(field: str) -> list[str]:
+    """The algorithms that read `field`, where only some do; [] for a field every algorithm reads."""
+    return [name for name, settings in ALGORITHMS.items() if field in settings.owns]
+
+
+def _resolved(hook):
+    """A callable, or a "module:function" name imported now."""
+    if not isinstance(hook, str):
+        return hook
+    module, _, name = hook.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def of(config) -> AlgorithmSettings:
+    """The run's algorithm (`config.algorithm`, validated by the config)."""
     return ALGORITHMS[config.algorithm]
 
 
 def make_learner(config, obs_size: int, action_size: int):
-    return of(config).make_learner(config, obs_size, action_size)
+    return _resolved(of(config).learner)(config, obs_size, action_size)
 
 
 def make_policy(config, action_size: int):
-    return of(config).make_policy(config, action_size)
+    return _resolved(of(config).policy)(config, action_size)
+
+
+def start_warnings(config) -> list[str]:
+    return list(_resolved(of(config).start_warnings)(config))
+
+
+def start_notes(config) -> list[str]:
+    return list(_resolved(of(config).start_notes)(config))
+
+
+def cuda_kernels(config) -> dict:
+    return dict(_resolved(of(config).cuda_kernels)(config))
+
+
+for _settings in (kdac_settings.SETTINGS, td3_settings.DDPG, td3_settings.TD3, sac_settings.SETTINGS,
+                  tqc_settings.SETTINGS, sdpg_settings.SETTINGS):
+    register(_settings)

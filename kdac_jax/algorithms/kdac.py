@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from kdac_jax import losses
+from kdac_jax.algorithms.kdac_settings import unclipped_from
 from kdac_jax.config import setting_label
 from kdac_jax.kernels import cuda_sort, fused_target, pallas_target
 from kdac_jax.learner import (adam, ActorCriticState, Learner, Policy, action_saturation,
@@ -21,8 +22,11 @@ from kdac_jax.learner import (adam, ActorCriticState, Learner, Policy, action_sa
 from kdac_jax.networks import QuantileCritic, monotone_quantiles
 from kdac_jax.replay_buffer import Transition
 
-HYPERPARAMS = ("k_start", "k_end", "eta")
-"""The settings traced per agent (`config.ALGORITHMS`): a sweep's agents may differ in them."""
+
+
+def monotone_head(config) -> bool:
+    """Whether the critic's quantiles come ascending by construction (no sort needed)."""
+    return config.quantile_head == "monotone"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +60,7 @@ def start_warnings(config) -> list[str]:
     lines = []
     for setting in config.sweep_settings():
         alone = config.setting_config(setting)
-        unclipped = alone.unclipped_from()
+        unclipped = unclipped_from(alone)
         if unclipped is not None:
             where = f" (sweep setting {setting_label(setting)})" if setting else ""
             lines.append(f"warning: k_end={alone.k_end} with num_quantiles={config.num_quantiles} "
@@ -98,7 +102,7 @@ def sample_mc_actions(key, action, num_samples, mean, std, clip):
 def quantile_sort(config):
     """The sort every loss uses: none for the monotone head (ascending by construction), the CUDA
     kernel for sort_kernel=cuda (checked and built here, before anything is compiled), else jnp's."""
-    if config.monotone_head:
+    if monotone_head(config):
         return losses.presorted
     if config.sort_kernel == "cuda":
         cuda_sort.ensure_available()
@@ -128,7 +132,7 @@ def target_critic_pass(config, critic: QuantileCritic):
 
         return xla_pass
     pallas_target.ensure_available(config)
-    head = monotone_quantiles if config.monotone_head else lambda q: q
+    head = monotone_quantiles if monotone_head(config) else lambda q: q
     dtype, interpret = pallas_operands(config), config.target_mlp == "pallas_interpret"
     return lambda params, obs, actions: head(
         pallas_target.critic_at_samples(params, obs, actions, dtype, interpret))
@@ -157,7 +161,7 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
     policy = make_policy(config, action_size)
     actor = policy.module
     critic = QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
-                            config.critic_layer_norm, config.monotone_head, config.matmul_dtype)
+                            config.critic_layer_norm, monotone_head(config), config.matmul_dtype)
     actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
     sort = quantile_sort(config)
     kl_target = kl_target_from_pass(config, sort) if config.kl_regularization else None

@@ -10,7 +10,7 @@ the soft actor-critic update that TQC (`kdac_jax.algorithms.tqc`) shares.
 - the target critics are Polyak-averaged after every step; there is no target actor. It acts by
   sampling pi(.|s) and is evaluated with its mean action tanh(mu(s)).
 Settings shared with KDAC (Table II): networks, learning rates, batch, buffer, tau =
-`target_smoothing`, gamma, warmup. Fields read: those, plus init_alpha and alpha_lr.
+`target_smoothing`, gamma, warmup. Fields read: those, plus its own (`sac_settings`).
 """
 
 import dataclasses

@@ -11,11 +11,11 @@ eps_1..eps_n ~ N(0, 1) to n samples of the return distribution Z(s, a).
   K = 0, `losses.clipped_quantile_huber_loss`); gradients flow through the sort.
 - The actor ascends the mean of the generated samples, (1/n) sum_i G(s, pi(s), eps_i).
 - Both targets are Polyak-averaged after every step; it explores with N(0, 0.1) on the online
-  actor (its acting defaults in `config.ALGORITHMS`), the KDAC paper's shared settings (Table II).
+  actor (the defaults of `kdac_jax.settings` for an algorithm that declares none), the KDAC paper's shared settings (Table II).
 How the noise enters the network, which the SDPG paper leaves open: one noise value at a time, as
 a third input of the critic's first layer beside the state and the action, one output per pass:
 z_i = G(s, a, eps_i) over n rows per state-action (`noise_input`; docs/DESIGN.md says why).
-Fields read: the shared ones, num_quantiles (n, the samples per state-action), huber_kappa.
+Fields read: the shared ones and its own (`sdpg_settings`).
 """
 
 import jax

@@ -9,8 +9,8 @@
   `policy_noise`, `noise_clip`); the actor ascends Q_1 and it and the targets step once every
   `policy_delay` critic steps.
 Settings shared with KDAC (the paper's Table II): networks, learning rates, batch, buffer, tau =
-`target_smoothing`, gamma, warmup; exploration N(0, 0.1) on the online actor (its acting defaults in `config.ALGORITHMS`).
-Fields read: those, plus policy_noise, noise_clip, policy_delay (TD3).
+`target_smoothing`, gamma, warmup; exploration N(0, 0.1) on the online actor (the shared acting fields' defaults, which `td3_settings` keeps).
+Fields read: those, plus TD3's own (`td3_settings`).
 """
 
 import jax

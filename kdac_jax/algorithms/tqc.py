@@ -10,22 +10,17 @@ atoms each.
   midpoints tau_i = (2i + 1) / 2N, averaged over the batch, critics, atoms and targets;
 - the actor ascends the mean of all C x N atoms (minus alpha log pi), as TQC's reference code.
 The paper's 200 atoms per critic with d = 16 (TQC's share of 2 in 25) are the default; TQC's own
-setting is `--num_quantiles 25` (d = 2). Fields read: SAC's, plus num_critics, num_quantiles,
-drop_share.
+setting is `--num_quantiles 25` (d = 2). Fields read: SAC's, plus its own (`tqc_settings`).
 """
 
 import jax.numpy as jnp
 
 from kdac_jax.algorithms.sac import SoftCritic, make_policy, make_soft_actor_critic
+from kdac_jax.algorithms.tqc_settings import dropped_per_critic
 from kdac_jax.learner import Learner
 from kdac_jax.networks import CriticEnsemble
 
 __all__ = ["make_learner", "make_policy"]
-
-
-def dropped_per_critic(config) -> int:
-    """d: atoms per critic dropped from the top of the pooled target."""
-    return round(config.drop_share * config.num_quantiles)
 
 
 def truncated_mixture_target(q_next, log_prob_next, alpha, reward, discount, kept: int):

@@ -16,7 +16,7 @@ with the same contract in plain XLA.
 import jax
 import jax.numpy as jnp
 
-from kdac_jax.config import CUDA_SORT_MAX_ROW
+from kdac_jax.algorithms.kdac_settings import CUDA_SORT_MAX_ROW
 from kdac_jax.kernels import cuda_ffi
 
 SOURCE = cuda_ffi.CSRC / "row_sort.cu"

@@ -16,7 +16,8 @@ order of its sums (bench/fused_target.py checks both on the GPU).
 import jax
 import jax.numpy as jnp
 
-from kdac_jax.config import FUSED_TARGET_MAX_ROW, FUSED_TARGET_MAX_TILE_BYTES, ConfigError
+from kdac_jax.algorithms.kdac_settings import FUSED_TARGET_MAX_ROW, FUSED_TARGET_MAX_TILE_BYTES
+from kdac_jax.config import ConfigError
 from kdac_jax.kernels import cuda_ffi
 
 SOURCE = cuda_ffi.CSRC / "fused_target.cu"
