@@ -23,12 +23,17 @@ from absl import logging as absl_logging
 from kdac_jax import config as config_lib
 
 STATE_FIELDS = config_lib.state_fields()  # what the saved state means: a resume keeps them
-STATE_FORMAT = 1
+STATE_FORMAT = 2
 """The layout of the saved training carry, written beside each checkpoint (its `format` item) with
 the package's version. Raise it with any change to what the carry holds, and remake the test
 fixture of a current run (tests/test_saved_format.py says how): a run of another layout is refused
-on resume by name. Checkpoints without the item were written by kdac-jax 0.1.0 before it recorded
-one; those of its last layout (this one) resume, older ones are refused by name."""
+on resume by name, unless `RETIRED_LEAVES` says how to read it. Checkpoints without the item were
+written by kdac-jax 0.1.0 before it recorded one, in format 1."""
+RETIRED_LEAVES = {1: ("train_state.grad_steps",), None: ("train_state.grad_steps",)}
+"""Older formats that still resume: format -> the leaves its carry held that this one does not
+(format 1 counted gradient steps in every learner's state, which the shared `learner.Step` made
+redundant in format 2). Their checkpoints are read without those leaves; any other difference is
+refused by name."""
 ORBAX_MARKERS = ("_CHECKPOINT_METADATA", "commit_success.txt", "state")
 """What marks a folder in checkpoints/ as a checkpoint this package saved (Orbax's step metadata and
 commit marker, the saved state's item), whichever Orbax version wrote it, damaged or not."""
@@ -266,20 +271,30 @@ def _names(path) -> tuple:
     return tuple(str(getattr(key, "name", getattr(key, "key", getattr(key, "idx", key)))) for key in path)
 
 
+def _saved_leaves(run_dir, step: int) -> set[str]:
+    """The dotted names of the leaves a checkpoint's state holds (from its metadata)."""
+    with ocp.StandardCheckpointer() as reader, _quiet():
+        saved = reader.metadata(checkpoint_dir(run_dir) / str(step) / "state").item_metadata.tree
+    return _leaf_names(saved)
+
+
+def _leaf_names(tree) -> set[str]:
+    return {".".join(_names(path)) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
 def _raise_if_other_format(run_dir, step: int, tree) -> None:
     """OtherFormatError where the checkpoint's saved tree has other fields than `tree` (the carry
-    this version saves): a run of another version, which a resume cannot continue."""
+    this version saves), beyond those its format retired (`RETIRED_LEAVES`): a run of another
+    version, which a resume cannot continue."""
     try:
-        with ocp.StandardCheckpointer() as reader, _quiet():
-            saved = reader.metadata(checkpoint_dir(run_dir) / str(step) / "state").item_metadata.tree
+        have = _saved_leaves(run_dir, step)
         written = saved_format(run_dir, step)
     except Exception:  # unreadable metadata: damage, which the caller reports
         return
-    have = {_names(path) for path, _ in jax.tree_util.tree_flatten_with_path(saved)[0]}
-    want = {_names(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]}
-    if have == want:
+    want = _leaf_names(tree)
+    differ = sorted(have ^ want)
+    if not differ or (not want - have and set(differ) <= set(RETIRED_LEAVES.get(written["state_format"], ()))):
         return
-    differ = sorted(".".join(p) for p in have ^ want)
     layout = "unrecorded" if written["state_format"] is None else written["state_format"]
     raise OtherFormatError(
         f"checkpoint {step} in {run_dir} holds the training state of kdac-jax {written['kdac_jax']} "
@@ -308,14 +323,34 @@ def restore(run_dir, template_carry, config, step: int | None = None):
     step = require_step(run_dir, step)
     tree = _saved_tree(template_carry, config.checkpoint_buffer)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
+    older = _retired_leaves(run_dir, step, tree)
     try:
         with _opened(run_dir) as manager:
-            restored = manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract)))["state"]
+            if older:  # an older format's: read what this carry holds, leave its retired leaves
+                restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+                    item=abstract, partial_restore=True)))["state"]
+            else:
+                restored = manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract)))["state"]
     except Exception as err:
         _raise_if_other_format(run_dir, step, tree)
         raise CheckpointError(f"checkpoint {step} in {run_dir} cannot be restored: {_reason(err)}") from None
     return _fill_from_template(restored, template_carry)
+
+
+def _retired_leaves(run_dir, step: int, tree) -> tuple[str, ...]:
+    """For a checkpoint of an older format that still resumes (`RETIRED_LEAVES`), the leaves it
+    holds beyond `tree`; () for one of this format, of another, or whose metadata cannot be read
+    (the restore then says what is wrong)."""
+    try:
+        written = saved_format(run_dir, step)["state_format"]
+        have = _saved_leaves(run_dir, step)
+    except Exception:
+        return ()
+    want = _leaf_names(tree)
+    if written == STATE_FORMAT or written not in RETIRED_LEAVES or want - have:
+        return ()
+    return tuple(sorted(have - want)) if have - want <= set(RETIRED_LEAVES[written]) else ()
 
 
 def restore_newest(run_dir, template_carry, config):

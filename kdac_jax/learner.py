@@ -89,7 +89,6 @@ class ActorCriticState:
     target_critic_params: dict
     actor_opt_state: optax.OptState
     critic_opt_state: optax.OptState
-    grad_steps: jax.Array
 
 
 def init_actor_critic(key, policy: Policy, critic: nn.Module, actor_opt, critic_opt, obs_size: int,
@@ -102,8 +101,7 @@ def init_actor_critic(key, policy: Policy, critic: nn.Module, actor_opt, critic_
     return ActorCriticState(actor_params=actor_params, critic_params=critic_params,
                             target_actor_params=actor_params, target_critic_params=critic_params,
                             actor_opt_state=actor_opt.init(actor_params),
-                            critic_opt_state=critic_opt.init(critic_params),
-                            grad_steps=jnp.zeros((), jnp.int32))
+                            critic_opt_state=critic_opt.init(critic_params))
 
 
 def actor_critic_finite_parts(state: ActorCriticState, metrics) -> dict:

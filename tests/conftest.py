@@ -90,6 +90,14 @@ def tiny(overrides: dict) -> dict:
     return {**{k: v for k, v in TINY.items() if k not in foreign}, **overrides}
 
 
+def critic_updates(train_state):
+    """Gradient steps a learner state has taken: its critic's Adam step count (every learner steps
+    its critic on every gradient step)."""
+    import optax
+
+    return optax.tree_utils.tree_get(train_state.critic_opt_state, "count")
+
+
 def tiny_config(**overrides) -> RunConfig:
     """Tiny sizes that compile and run in seconds on a CPU."""
     return RunConfig(**tiny(overrides)).validate()

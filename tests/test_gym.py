@@ -14,7 +14,7 @@ from kdac_jax.host_envs import HostVectorEnv
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import initial_key, make_train
 
-from conftest import TraceCounter
+from conftest import TraceCounter, critic_updates
 
 pytest.importorskip("gymnasium")
 
@@ -86,7 +86,7 @@ def test_no_recompilation_across_chunks():
         carry, metrics = chunk(carry)
     assert int(metrics["env_steps"]) == 200 + 3 * 100
     assert traces["train_chunk"] == 1 and traces["act"] == 1
-    assert int(carry.train_state.grad_steps) == 300  # one update per transition
+    assert int(critic_updates(carry.train_state)) == 300  # one update per transition
 
 
 def test_several_host_envs_and_update_ratio():
@@ -95,7 +95,7 @@ def test_several_host_envs_and_update_ratio():
     trainer = make_train(config)
     carry = trainer.train_chunk(trainer.warmup(trainer.init(initial_key(config))))[0]
     assert int(carry.env_steps) == 300 and int(carry.buffer.size) == 300
-    assert int(carry.train_state.grad_steps) == 50  # 50 vectorised steps x 1 update
+    assert int(critic_updates(carry.train_state)) == 50  # 50 vectorised steps x 1 update
     rows = np.asarray(carry.buffer.data.obs[:300])
     assert not np.allclose(rows[0::2], rows[1::2])  # the two envs are different episodes
 

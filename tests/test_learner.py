@@ -11,7 +11,7 @@ import pytest
 from kdac_jax import losses
 from kdac_jax.algorithms.kdac import make_kdac as make_learner, sample_mc_actions
 
-from conftest import np_target, random_transitions, tiny_config
+from conftest import critic_updates, np_target, random_transitions, tiny_config
 
 OBS, ACT, B = 5, 3, 16
 
@@ -124,7 +124,7 @@ def test_actor_gradient_only_through_actor(setup):
     jax.tree.map(lambda t, o, old: np.testing.assert_allclose(t, xi * o + (1 - xi) * old, rtol=1e-5,
                                                               atol=1e-7),
                  new_state.target_critic_params, new_state.critic_params, state.target_critic_params)
-    assert int(new_state.grad_steps) == 1
+    assert int(critic_updates(new_state)) == 1
 
 
 @pytest.mark.parametrize("head", ["free", "monotone"])

@@ -121,7 +121,7 @@ def test_each_optimiser_state_is_carried_from_step_to_step(name):
         counts = _adam_counts(getattr(state, f))
         assert counts and all(c == moved[f] for c in counts), (f, counts, moved[f])
         assert moved[f] >= steps // 2  # every step, or every policy_delay-th
-    assert int(state.grad_steps) == steps
+    assert not hasattr(state, "grad_steps")  # one step counter: the shared `learner.Step`
 
 
 def _params(state) -> dict:

@@ -21,6 +21,8 @@ from kdac_jax import checkpoint, cli
 HERE = pathlib.Path(__file__).resolve().parent
 FIXTURE = HERE / "fixtures" / f"run_format{checkpoint.STATE_FORMAT}"
 UNRECORDED = HERE / "fixtures" / "run_ee3a940"
+FORMAT_1 = HERE / "fixtures" / "run_format1"
+"""A run of format 1 (main at 0de08f6, before the learners' own step counters were retired)."""
 SIZES = dict(env="point_mass", num_envs=4, episode_length=20, actor_hidden=(8,), critic_hidden=(8,),
              num_quantiles=4, mc_samples=2, batch_size=8, warmup_steps=40, buffer_size=200,
              update_ratio=0.25, log_every=200, eval_every=200, eval_episodes=2, total_steps=400,
@@ -110,6 +112,27 @@ def test_a_run_from_before_the_format_record_resumes_where_its_layout_is_this_on
     summary = kdac_jax.train({"total_steps": 800}, run_dir=run, resume=True, progress=False)
     assert summary["finished"] and checkpoint.saved_format(run, 800)["state_format"] == checkpoint.STATE_FORMAT
     assert json.loads((run / "summary.json").read_text())["env_steps"] == 800
+
+
+def test_a_run_of_a_retired_format_resumes_without_its_retired_leaves(tmp_path):
+    """Format 1's carry held each learner's own gradient-step count (`RETIRED_LEAVES`): its run
+    resumes, from the parameters it saved, and writes this format from then on."""
+    run = tmp_path / "run"
+    shutil.copytree(FORMAT_1, run)
+    assert checkpoint.saved_format(run, 400)["state_format"] == 1 != checkpoint.STATE_FORMAT
+    saved_policy, _ = kdac_jax.load_policy(run, step=400)
+    summary = kdac_jax.train({"total_steps": 800}, run_dir=run, resume=True, progress=False)
+    assert summary["finished"] and summary["env_steps"] == 800
+    assert checkpoint.saved_format(run, 800)["state_format"] == checkpoint.STATE_FORMAT
+    obs = np.linspace(-1, 1, 8, dtype=np.float32).reshape(4, 2)
+    trained_on, _ = kdac_jax.load_policy(run, step=800)
+    assert not np.allclose(np.asarray(trained_on(obs)), np.asarray(saved_policy(obs)))  # it trained on
+    from kdac_jax.metrics_log import read_metrics
+
+    records = read_metrics(run)
+    steps = [r["env_steps"] for r in records]
+    assert steps[:2] == [240, 400] and steps[-1] == 800 and steps == sorted(set(steps))
+    assert all(np.isfinite(r["training/critic_loss"]) for r in records[2:])
 
 
 if __name__ == "__main__":

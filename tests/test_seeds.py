@@ -65,7 +65,6 @@ def test_td3_delayed_step_is_a_branch_with_seeds_vmapped_and_runs_every_policy_d
     assert "conditional" in trainer.compile_chunk(carry).program.as_text()
     for steps, actor_steps in zip(range(1, 6), (0, 0, 1, 1, 1)):  # chunks of one gradient step
         carry, _ = trainer.train_chunk(carry)
-        np.testing.assert_array_equal(carry.train_state.grad_steps, [steps] * 2)
         np.testing.assert_array_equal(carry.train_state.critic_opt_state[0].count, [steps] * 2)
         # the delayed steps are the third, sixth, ... (grad_steps % 3 == 2, counted from 0)
         np.testing.assert_array_equal(carry.train_state.actor_opt_state[0].count, [actor_steps] * 2)

@@ -10,7 +10,7 @@ from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_action_baseline
 from kdac_jax.trainer import make_train
 
-from conftest import TraceCounter, tiny_config
+from conftest import TraceCounter, critic_updates, tiny_config
 
 
 def random_policy_return(config, episodes=64):
@@ -29,11 +29,11 @@ def test_learns_point_mass_far_above_random_policy():
     trainer = make_train(config, traces)
     carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
     assert int(carry.env_steps) == 1000 and int(carry.buffer.size) == 1000
-    assert int(carry.train_state.grad_steps) == 0
+    assert int(critic_updates(carry.train_state)) == 0
     for _ in range(7):
         carry, metrics = trainer.train_chunk(carry)
     assert int(metrics["env_steps"]) == 8000
-    assert int(carry.train_state.grad_steps) == 7 * config.chunk_env_steps * config.updates_per_env_step
+    assert int(critic_updates(carry.train_state)) == 7 * config.chunk_env_steps * config.updates_per_env_step
     result = trainer.evaluate(carry, jax.random.PRNGKey(9))
     random_return = random_policy_return(config)
     # the trained policy scores about 45 of at most 50; uniform random actions about 8

@@ -231,8 +231,7 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
                 actor_params=actor_params, critic_params=critic_params,
                 target_actor_params=polyak(config, actor_params, state.target_actor_params),
                 target_critic_params=polyak(config, critic_params, state.target_critic_params),
-                actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
-                grad_steps=state.grad_steps + 1)
+                actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
         return state, metrics
 

@@ -37,7 +37,6 @@ class SoftState:
     actor_opt_state: optax.OptState
     critic_opt_state: optax.OptState
     alpha_opt_state: optax.OptState
-    grad_steps: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,8 +118,7 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
                          target_critic_params=critic_params, log_alpha=log_alpha,
                          actor_opt_state=actor_opt.init(actor_params),
                          critic_opt_state=critic_opt.init(critic_params),
-                         alpha_opt_state=alpha_opt.init(log_alpha),
-                         grad_steps=jnp.zeros((), jnp.int32))
+                         alpha_opt_state=alpha_opt.init(log_alpha))
 
     def critic_loss(critic_params, state: SoftState, batch: Transition, key):
         next_action, next_log_prob = sample(state.actor_params, batch.next_obs, key)
@@ -151,8 +149,7 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
             actor_params=actor_params, critic_params=critic_params,
             target_critic_params=polyak(config, critic_params, state.target_critic_params),
             log_alpha=log_alpha, actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state,
-            grad_steps=state.grad_steps + 1)
+            critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha,
                    "entropy": -jnp.mean(log_prob), "action_saturation": action_saturation(action),
                    **c_aux}

@@ -93,8 +93,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
             actor_params=actor_params, actor_opt_state=actor_opt_state,
             critic_params=critic_params, critic_opt_state=critic_opt_state,
             target_actor_params=polyak(config, actor_params, state.target_actor_params),
-            target_critic_params=polyak(config, critic_params, state.target_critic_params),
-            grad_steps=state.grad_steps + 1)
+            target_critic_params=polyak(config, critic_params, state.target_critic_params))
         return state, {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
 
     def value(state: ActorCriticState, obs, action, env_steps, hparams):

@@ -91,7 +91,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         delayed = step.grad_steps % policy_delay == policy_delay - 1
         state = jax.lax.cond(delayed, actor_and_targets, lambda s: s, state)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
-        return state.replace(grad_steps=state.grad_steps + 1), metrics
+        return state, metrics
 
     def value(state: ActorCriticState, obs, action, env_steps, hparams):
         """Q_1(s, a), the critic the actor ascends."""
