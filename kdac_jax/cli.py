@@ -3,6 +3,7 @@
 import argparse
 import pathlib
 import sys
+import typing
 
 from kdac_jax import api
 from kdac_jax import config as config_lib
@@ -31,7 +32,9 @@ def _metavar(name: str, default) -> str:
         return METAVARS[name]
     if isinstance(default, tuple):
         return "[INT,...]"
-    return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR", type(None): "FLOAT"}[type(default)]
+    hint = typing.get_type_hints(config_lib.RunConfig)[name]
+    return {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR", int | None: "INT",
+            float | None: "FLOAT"}[hint]
 
 
 def _presets_asked(argv) -> tuple[str, str | None]:

@@ -18,7 +18,7 @@ import typing
 import yaml
 
 from kdac_jax import algorithms
-from kdac_jax.settings import NOT_SET, field_docs as declared_docs, is_positive, range_error, setting, spoken_list
+from kdac_jax.settings import field_docs as declared_docs, is_positive, range_error, setting, spoken_list
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "configs"  # package data; configs/ links here
 PRESET_ENVS = ("ant", "halfcheetah", "walker2d", "point_mass", "gym:Ant-v5", "gym:HalfCheetah-v5",
@@ -462,13 +462,12 @@ class _RunConfigMethods:
         settings = self.sweep_settings()
         if self.host_env:
             raise ConfigError(f"sweep={self.sweep!r} is invalid: must be empty for a gym: environment")
-        for setting in settings:
+        for values in settings:
             try:
-                self.setting_config(setting).validate()
+                self.setting_config(values).validate()
             except ConfigError as err:
                 raise ConfigError(f"sweep={self.sweep!r} is invalid: its setting "
-                                  f"{setting_label(setting)} gives {err}") from None
-
+                                  f"{setting_label(values)} gives {err}") from None
 
 
 def _compose() -> type:

@@ -46,6 +46,7 @@ def test_help_documents_every_flag():
     assert body.index(owned[0]) < body.index("--num_quantiles INT") < body.index(owned[1])  # first owner's
     assert "--actor_lr FLOAT" in proc.stdout and "--act_with {auto,target,online}" in proc.stdout
     assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
+    assert "--episode_length INT" in proc.stdout and "--explore_noise FLOAT" in proc.stdout  # int or null
     assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
     assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
     assert "(default 1.0; ant preset: 1.0; read by kdac; a --sweep may vary it)" in text  # the default env's
@@ -117,6 +118,23 @@ def test_help_with_an_algorithm_shows_what_its_acting_defaults_mean():
     assert "(default 'auto', for td3 'online')" in text  # act_with
     assert "(default null, for td3 0.1)" in text  # explore_noise
     assert "(default 'auto', for kdac 'target')" in " ".join(run_cli("--help").stdout.split())
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_help_with_an_algorithm_lists_its_own_fields_and_what_a_sweep_may_vary(algorithm):
+    """Its own fields under its title with its own docstrings, no other algorithm's, and each
+    traced field marked as one a --sweep may vary."""
+    from kdac_jax import cli as cli_lib
+    from kdac_jax.config import field_docs, foreign_fields
+
+    text = " ".join(cli_lib.build_parser("point_mass", algorithm).format_help().split())
+    settings = ALGORITHMS[algorithm]
+    if settings.owns:
+        assert f"{settings.title}:" in text
+    for name in settings.owns:
+        assert f"--{name} " in text and field_docs(algorithm)[name] in text
+    assert not [name for name in foreign_fields(algorithm) if f"--{name} " in text]
+    assert text.count("a --sweep may vary it") == len(settings.traced)
 
 
 @pytest.mark.parametrize("args", [["--help", "--algorithm", "nope"], ["--algorithm", "TD3", "--help"],
