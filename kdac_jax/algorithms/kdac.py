@@ -23,7 +23,6 @@ from kdac_jax.networks import QuantileCritic, monotone_quantiles
 from kdac_jax.replay_buffer import Transition
 
 
-
 def monotone_head(config) -> bool:
     """Whether the critic's quantiles come ascending by construction (no sort needed)."""
     return config.quantile_head == "monotone"
