@@ -22,7 +22,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 FIXTURE = HERE / "fixtures" / f"run_format{checkpoint.STATE_FORMAT}"
 UNRECORDED = HERE / "fixtures" / "run_ee3a940"
 FORMAT_1 = HERE / "fixtures" / "run_format1"
-"""A run of format 1 (main at 0de08f6, before the learners' own step counters were retired)."""
+"""A run of format 1 (made at df41d82, before the learners' own step counters were retired)."""
 SIZES = dict(env="point_mass", num_envs=4, episode_length=20, actor_hidden=(8,), critic_hidden=(8,),
              num_quantiles=4, mc_samples=2, batch_size=8, warmup_steps=40, buffer_size=200,
              update_ratio=0.25, log_every=200, eval_every=200, eval_episodes=2, total_steps=400,
