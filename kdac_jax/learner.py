@@ -150,8 +150,9 @@ def gradient_step(loss_fn, optimizer, params, opt_state, *args):
     return loss, aux, params, opt_state
 
 
-def adam(config, learning_rate: float) -> optax.GradientTransformation:
-    """Adam at `learning_rate`: over each parameter array, or with `flat_optimizer` over one flat
+def adam(config, learning_rate) -> optax.GradientTransformation:
+    """Adam at `learning_rate` (a float, or a traced scalar: Adam's state does not depend on it, so
+    an update may build its optimiser at an agent's traced rate): over each parameter array, or with `flat_optimizer` over one flat
     buffer of all of a network's parameters (`optax.flatten`): its moments are one vector, and one
     elementwise kernel updates every parameter. Adam is elementwise: the values are the same up to
     float32 rounding (XLA fuses the same operations otherwise)."""

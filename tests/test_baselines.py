@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from kdac_jax import algorithms, networks
+from kdac_jax.agent import member_hyperparams
 from kdac_jax.algorithms import sac, sdpg, td3, tqc
 from kdac_jax.config import ALGORITHMS, foreign_fields, make_config
 from kdac_jax.learner import Step
@@ -132,7 +133,7 @@ def first_update(algorithm, **overrides):
     if hasattr(state, "target_actor_params"):
         state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
     batch, key = make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
-    new_state, metrics = jax.jit(learner.update)(state, batch, key, Step.at(), {})
+    new_state, metrics = jax.jit(learner.update)(state, batch, key, Step.at(), member_hyperparams(config))
     return config, learner, state, batch, key, new_state, metrics
 
 
@@ -161,7 +162,7 @@ def test_td3_steps_the_actor_and_targets_every_second_step_and_ddpg_every_step()
         state, update = learner.init(jax.random.PRNGKey(0)), jax.jit(learner.update)
         for step, expected in enumerate(moves):
             new, _ = update(state, make_batch(jax.random.PRNGKey(step)), jax.random.PRNGKey(9),
-                            Step.at(env_steps=1000, grad_steps=step), {})
+                            Step.at(env_steps=1000, grad_steps=step), member_hyperparams(config))
             changed = lambda a, b: any(bool(jnp.any(x != y)) for x, y in
                                        zip(jax.tree.leaves(a), jax.tree.leaves(b)))
             assert changed(new.critic_params, state.critic_params)
@@ -272,7 +273,8 @@ def test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them
     if hasattr(state, "target_actor_params"):
         state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
     batch, key = make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
-    new, metrics = jax.jit(learner.update)(state, batch, key, Step.at(grad_steps=1), {})  # TD3's delayed step
+    new, metrics = jax.jit(learner.update)(state, batch, key, Step.at(grad_steps=1),  # TD3's delayed step
+                                            member_hyperparams(config))
     if algorithm in ("ddpg", "td3"):
         critic = networks.CriticEnsemble(1 if algorithm == "ddpg" else 2, 1, config.critic_hidden)
         action = networks.Actor(ACT, config.actor_hidden).apply(state.actor_params, batch.obs)
@@ -311,7 +313,6 @@ def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
     """matmul_dtype=bfloat16: every matrix product of an update (forward and backward, targets
     included) takes bfloat16 operands and a float32 result; the update's losses and new
     parameters are float32, finite and close to the float32 update's."""
-    from kdac_jax.agent import member_hyperparams
     from test_networks import dot_operand_dtypes
 
     results = {}
@@ -349,7 +350,7 @@ def test_a_soft_actor_critic_variant_is_its_critics_and_target_only():
     learner = sac.make_soft_actor_critic(config, OBS, ACT, soft)
     state = learner.init(jax.random.PRNGKey(0))
     batch = random_transitions(jax.random.PRNGKey(1), B, OBS, ACT)
-    new, metrics = learner.update(state, batch, jax.random.PRNGKey(2), Step.at(B, 0), {})
+    new, metrics = learner.update(state, batch, jax.random.PRNGKey(2), Step.at(B, 0), member_hyperparams(config))
     assert jax.tree.leaves(new.critic_params)[0].shape[0] == 4 and np.isfinite(metrics["critic_loss"])
     chosen = np.asarray(pairs[-1])
     assert len(set(chosen.tolist())) == 2 and all(0 <= c < 4 for c in chosen)

@@ -169,9 +169,9 @@ def test_an_algorithms_acting_defaults_and_refusals():
     with pytest.raises(ConfigError, match=r"act_with='target' is invalid: must be online or auto for "
                                           r"algorithm=tqc"):
         make_config({"algorithm": "tqc", "act_with": "target"})
-    with pytest.raises(ConfigError, match=r"sweep='eta=0.1,1' is invalid: .*algorithm=td3 takes "
+    with pytest.raises(ConfigError, match=r"sweep='eta=0.1,1' is invalid: .*algorithm=ddpg takes "
                                           r"no traced field"):
-        make_config({"algorithm": "td3", "sweep": "eta=0.1,1"})
+        make_config({"algorithm": "ddpg", "sweep": "eta=0.1,1"})
     with pytest.raises(ConfigError, match=r"policy_delay=0 is invalid: must be a positive integer"):
         make_config({"algorithm": "td3", "policy_delay": 0})
 

@@ -1,5 +1,6 @@
-"""Sweeps: agents of one program that differ in k_start, k_end and eta (crossed with seeds), each
-matching the single run of its settings, logged per setting as a multi-seed run, resumed exactly."""
+"""Sweeps: agents of one program that differ in an algorithm's traced fields (KDAC's k_start, k_end
+and eta, crossed with seeds; each other algorithm's own), each matching the single run of its
+settings, logged per setting as a multi-seed run, resumed exactly."""
 
 import dataclasses
 import json
@@ -16,7 +17,8 @@ from kdac_jax.metrics_log import read_metrics
 from kdac_jax.run_dir import RunDirError
 from kdac_jax.trainer import initial_key, make_train
 
-from conftest import TraceCounter, tiny_config
+from conftest import TraceCounter, tiny, tiny_config
+from kdac_jax.algorithms import ALGORITHMS
 
 SWEEP = "k_start/k_end=0.25/0.125,0/0 eta=0.5,2"  # N = 8: K 2 -> 1, or 0 throughout
 LABELS = ["k_start=0.25_k_end=0.125_eta=0.5", "k_start=0.25_k_end=0.125_eta=2",
@@ -195,3 +197,35 @@ def test_a_restart_in_place_drops_the_stale_settings_of_another_sweep(tmp_path):
     runner.new_run_dir(again)
     names = sorted(p.name for p in (run_dir / "sweep").iterdir())
     assert names == ["mine"] and (run_dir / "sweep" / "mine" / "notes.txt").read_text() == "keep"
+
+
+@pytest.mark.parametrize("algorithm", [name for name, s in ALGORITHMS.items() if s.traced])
+def test_each_algorithm_sweeps_its_traced_fields_as_one_program_whose_agents_are_its_single_runs(algorithm):
+    """A sweep over (up to) two of the algorithm's traced fields, default values against other
+    ones, compiles one chunk program; each agent after two chunks is the single run of its setting
+    (float32 rounding of batched products apart, as for KDAC above)."""
+    from test_algorithm_fields import OTHER_VALUE
+
+    names = list(ALGORITHMS[algorithm].traced[:2])
+    base = tiny_config(**tiny({"algorithm": algorithm}))
+    points = [[getattr(base, n) for n in names], [OTHER_VALUE[n] for n in names]]
+    sweep = f"{'/'.join(names)}=" + ",".join("/".join(f"{v:g}" for v in p) for p in points)
+    config = dataclasses.replace(base, sweep=sweep).validate()
+    traces = TraceCounter()
+    trainer = make_train(config, traces)
+    carry = trainer.warmup(trainer.init(initial_key(config)))
+    for _ in range(2):
+        carry, metrics = trainer.train_chunk(carry)
+    assert traces["train_chunk"] == 1 and config.num_members == 2
+    for agent, alone in enumerate(config.member_configs()):
+        assert [getattr(alone, n) for n in names] == pytest.approx(points[agent])
+        single = make_train(alone)
+        one = single.warmup(single.init(initial_key(alone)))
+        for _ in range(2):
+            one, single_metrics = single.train_chunk(one)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[agent], b, rtol=1e-4, atol=1e-5),
+                     carry.train_state, one.train_state)
+        np.testing.assert_allclose(metrics["training/critic_loss"][agent],
+                                   single_metrics["training/critic_loss"], rtol=1e-4)
+    critic = lambda i: np.concatenate([np.ravel(x[i]) for x in jax.tree.leaves(carry.train_state.critic_params)])
+    assert not np.allclose(critic(0), critic(1))  # the same seed, other values: another agent

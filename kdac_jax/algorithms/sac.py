@@ -105,7 +105,7 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
     critic = soft.module
     target_entropy = -float(action_size)
     actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
-    alpha_opt = adam(config, config.alpha_lr)
+    alpha_opt = adam(config, config.alpha_lr)  # its state only: the update steps at the traced alpha_lr
 
     sample = lambda actor_params, obs, key: squashed_sample(policy, actor_params, obs, key)
 
@@ -143,8 +143,8 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
         a_loss, (log_prob, action), actor_params, actor_opt_state = gradient_step(
             actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params, alpha,
             batch.obs, actor_key)
-        log_alpha, alpha_opt_state = temperature_step(alpha_opt, state.log_alpha, state.alpha_opt_state,
-                                                      log_prob, target_entropy)
+        log_alpha, alpha_opt_state = temperature_step(adam(config, hparams["alpha_lr"]), state.log_alpha,
+                                                      state.alpha_opt_state, log_prob, target_entropy)
         state = state.replace(
             actor_params=actor_params, critic_params=critic_params,
             target_critic_params=polyak(config, critic_params, state.target_critic_params),

@@ -66,14 +66,14 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     def init(key) -> ActorCriticState:  # the critic's second input block is the action and noise
         return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size + 1)
 
-    def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key):
+    def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key, hparams):
         target_key, online_key = jax.random.split(key)
         next_action = policy.apply(state.target_actor_params, batch.next_obs)
         target = jax.lax.stop_gradient(sample_target(
             generate(state.target_critic_params, batch.next_obs, next_action, target_key),
             batch.reward, config.discount * (1.0 - batch.terminated)))
         samples = generate(critic_params, batch.obs, batch.action, online_key)
-        loss = losses.clipped_quantile_huber_loss(samples, target, 0, config.huber_kappa)
+        loss = losses.clipped_quantile_huber_loss(samples, target, 0, hparams["huber_kappa"])  # traced
         return loss, {"q_mean": jnp.mean(samples), "target_mean": jnp.mean(target)}
 
     def actor_loss(actor_params, critic_params, obs, key):
@@ -85,7 +85,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         critic_key, actor_key = jax.random.split(key)
         c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
             critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch,
-            critic_key)
+            critic_key, hparams)
         a_loss, a_aux, actor_params, actor_opt_state = gradient_step(
             actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params,
             batch.obs, actor_key)

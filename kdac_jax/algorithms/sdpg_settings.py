@@ -19,4 +19,4 @@ class SdpgFields:
 SETTINGS = AlgorithmSettings(
     name="sdpg", title="SDPG (Singh, Lee and Chen 2020): sample-based distributional critic",
     learner="kdac_jax.algorithms.sdpg:make_learner", policy="kdac_jax.algorithms.sdpg:make_policy",
-    fields=SdpgFields, size_fields=("num_quantiles",))
+    fields=SdpgFields, traced=("huber_kappa",), size_fields=("num_quantiles",))

@@ -55,10 +55,10 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
     def init(key) -> ActorCriticState:
         return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size)
 
-    def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key):
+    def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key, hparams):
         next_action = policy.apply(state.target_actor_params, batch.next_obs)
-        if smoothing:
-            next_action = smoothed_action(key, next_action, config.policy_noise, config.noise_clip)
+        if smoothing:  # TD3's smoothing noise and clip: traced (a sweep may vary them)
+            next_action = smoothed_action(key, next_action, hparams["policy_noise"], hparams["noise_clip"])
         target = jax.lax.stop_gradient(clipped_double_q_target(
             q_values(state.target_critic_params, batch.next_obs, next_action), batch.reward,
             config.discount * (1.0 - batch.terminated)))
@@ -72,7 +72,8 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
 
     def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
         c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
-            critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch, key)
+            critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch, key,
+            hparams)
         state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state)
         # the actor's loss is logged every step; its gradient is taken only on the delayed steps
         a_loss, a_aux = actor_loss(state.actor_params, critic_params, batch.obs)

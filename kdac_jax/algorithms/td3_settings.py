@@ -25,4 +25,4 @@ DDPG = AlgorithmSettings(
 TD3 = AlgorithmSettings(
     name="td3", title="TD3 (Fujimoto et al. 2018): target policy smoothing, delayed actor",
     learner="kdac_jax.algorithms.td3:make_td3_learner", policy="kdac_jax.algorithms.td3:make_policy",
-    fields=Td3Fields)
+    fields=Td3Fields, traced=("policy_noise", "noise_clip"))
