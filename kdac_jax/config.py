@@ -200,7 +200,6 @@ class SharedFields:
     resumed run continues the same W&B run; empty: off."""
 
 
-
 def algorithm_default(algorithm: str, field: str):
     """What an auto field (`act_with`, `explore_noise`) left at auto means for `algorithm`: its
     declared default, else the field's own (`setting(auto=...)`)."""

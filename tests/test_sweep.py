@@ -58,6 +58,20 @@ def test_sweeps_refused_where_they_cannot_mean_anything():
         make_config({"env": "gym:Swimmer-v5", "sweep": "eta=0.5,1"})
 
 
+
+def assert_agent_is_its_single_run(carry, metrics, agent: int, alone) -> None:
+    """Agent `agent` of a sweep's carry after two chunks is the single run of `alone` after two
+    chunks, up to the float32 rounding of batched products (rtol 1e-4)."""
+    single = make_train(alone)
+    one = single.warmup(single.init(initial_key(alone)))
+    for _ in range(2):
+        one, single_metrics = single.train_chunk(one)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a[agent], b, rtol=1e-4, atol=1e-5),
+                 carry.train_state, one.train_state)
+    np.testing.assert_allclose(metrics["training/critic_loss"][agent],
+                               single_metrics["training/critic_loss"], rtol=1e-4)
+
+
 def test_each_agent_of_a_sweep_is_the_single_run_of_its_settings():
     config = tiny_config(sweep=SWEEP)
     traces = TraceCounter()
@@ -68,15 +82,7 @@ def test_each_agent_of_a_sweep_is_the_single_run_of_its_settings():
     np.testing.assert_array_equal(metrics["training/num_clipped"], [1, 1, 0, 0])
     assert traces["train_chunk"] == 1
     for agent in (1, 2):  # eta 2 with clipping; eta 0.5 without
-        alone = config.member_configs()[agent]
-        single = make_train(alone)
-        one = single.warmup(single.init(initial_key(alone)))
-        for _ in range(2):
-            one, single_metrics = single.train_chunk(one)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[agent], b, rtol=1e-4, atol=1e-5),
-                     carry.train_state, one.train_state)
-        np.testing.assert_allclose(metrics["training/critic_loss"][agent],
-                                   single_metrics["training/critic_loss"], rtol=1e-4)
+        assert_agent_is_its_single_run(carry, metrics, agent, config.member_configs()[agent])
     kernels = np.asarray(carry.train_state.critic_params["params"]["Dense_1"]["kernel"])
     assert not np.allclose(kernels[0], kernels[1])  # same seed, another eta: another agent
 
@@ -219,13 +225,6 @@ def test_each_algorithm_sweeps_its_traced_fields_as_one_program_whose_agents_are
     assert traces["train_chunk"] == 1 and config.num_members == 2
     for agent, alone in enumerate(config.member_configs()):
         assert [getattr(alone, n) for n in names] == pytest.approx(points[agent])
-        single = make_train(alone)
-        one = single.warmup(single.init(initial_key(alone)))
-        for _ in range(2):
-            one, single_metrics = single.train_chunk(one)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[agent], b, rtol=1e-4, atol=1e-5),
-                     carry.train_state, one.train_state)
-        np.testing.assert_allclose(metrics["training/critic_loss"][agent],
-                                   single_metrics["training/critic_loss"], rtol=1e-4)
+        assert_agent_is_its_single_run(carry, metrics, agent, alone)
     critic = lambda i: np.concatenate([np.ravel(x[i]) for x in jax.tree.leaves(carry.train_state.critic_params)])
     assert not np.allclose(critic(0), critic(1))  # the same seed, other values: another agent
