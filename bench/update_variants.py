@@ -7,7 +7,7 @@ Variants: the current learner in float32, with `target_dtype=bfloat16`, with
 bfloat16, float32 accumulation), on a CUDA GPU with `sort_kernel=cuda` and with
 `target_kernel=cuda`, and, with --base, an
 earlier `kdac.py` (loaded from its file; it must offer `make_kdac` and work with this checkout's
-other modules).
+other modules, its `step` taking one agent's hyperparameters as a dict, `agent.member_hyperparams`).
 """
 
 import argparse
@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 from common import add_set_argument, set_overrides, timed_compile, write_results
 from profile_update import kernel_summary
+from kdac_jax.agent import member_hyperparams
 from kdac_jax.algorithms import kdac
 from kdac_jax.kernels import fused_target
 from kdac_jax.config import make_config
@@ -39,13 +40,13 @@ def random_batches(key, count, batch_size, obs_size, action_size) -> Transition:
                       terminated=jnp.zeros((count, batch_size)))
 
 
-def time_updates(learner, batches, num_clipped, eta, repeats, unroll=1, trace_top=0) -> dict:
+def time_updates(learner, batches, num_clipped, hparams, repeats, unroll=1, trace_top=0) -> dict:
     """Median time of one `lax.scan` over `batches`; with `trace_top` > 0 also a traced further scan
     with its GPU kernels summed (`profile_update.kernel_summary`, that many largest kernels)."""
     keys = jax.random.split(jax.random.PRNGKey(1), batches.reward.shape[0])
 
     def run(state):
-        body = lambda s, xs: (learner.step(s, xs[0], xs[1], num_clipped, eta)[0], None)
+        body = lambda s, xs: (learner.step(s, xs[0], xs[1], num_clipped, hparams)[0], None)
         return jax.lax.scan(body, state, (batches, keys), unroll=unroll)[0]
 
     state = learner.init(jax.random.PRNGKey(0))
@@ -108,7 +109,8 @@ def main():
         rows.append({"variant": name, "batch_size": config.batch_size,
                      "num_quantiles": config.num_quantiles, "mc_samples": config.mc_samples,
                      "target_kernel": fused_target.resolve(setting),  # auto resolved: which ran
-                     **time_updates(learner, batches, num_clipped, config.eta, args.repeats)})
+                     **time_updates(learner, batches, num_clipped, member_hyperparams(setting),
+                                     args.repeats)})
         print(f"{name:>20}: {rows[-1]['updates_per_s']:8,.0f} updates/s "
               f"({rows[-1]['us_per_update']:.0f} us), compile {rows[-1]['compile_s']:.1f} s, "
               f"spread {rows[-1]['spread']:.1%}", flush=True)

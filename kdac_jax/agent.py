@@ -41,7 +41,7 @@ def member_hyperparams(config) -> dict:
     (`TrainingCarry.hparams`), so a program does not depend on them. Scalars for one agent, [M]
     arrays along the agent axis for M agents."""
     members = config.member_configs()
-    values = {name: np.array([getattr(m, name) for m in members], np.float32)
+    values = {name: np.array([m.traced_value(name) for m in members], np.float32)
               for name in (*config.sweepable, "total_steps")}
     return {k: v if len(members) > 1 else v[0] for k, v in values.items()}
 
@@ -136,7 +136,7 @@ def make_agent(config, learner: Learner, mesh=None) -> Agent:
 
     def act(carry: TrainingCarry, obs):
         key, act_key, update_key = jax.random.split(carry.key, 3)
-        return key, learner.act(carry.train_state, obs, act_key), update_key
+        return key, learner.act(carry.train_state, obs, act_key, carry.hparams), update_key
 
     def store(carry: TrainingCarry, transition) -> TrainingCarry:
         with jax.named_scope("replay_insert"):

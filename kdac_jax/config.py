@@ -211,8 +211,14 @@ class _RunConfigMethods:
 
     @property
     def sweepable(self) -> tuple[str, ...]:
-        """The fields this run's learner takes traced (its declaration's), which a sweep may vary."""
-        return ALGORITHMS[self.algorithm].traced if self.algorithm in ALGORITHMS else ()
+        """The fields this run's learner takes traced (`algorithms.traced_fields`), which a sweep
+        may vary."""
+        return algorithms.traced_fields(self.algorithm) if self.algorithm in ALGORITHMS else ()
+
+    def traced_value(self, name: str) -> float:
+        """The value of traced field `name` the learner computes with: the acting noise resolved
+        for the algorithm where `explore_noise` is left at auto."""
+        return self.acting_noise if name == algorithms.ACTING_NOISE else getattr(self, name)
 
     @property
     def host_env(self) -> bool:
@@ -255,12 +261,10 @@ class _RunConfigMethods:
             names = names_text.split("/")
             bad = [n for n in names if n not in self.sweepable]
             if not sep or not values_text or bad or not names_text:
-                among = (f"names among {', '.join(self.sweepable)}" if self.sweepable else
-                         f"a name, but algorithm={self.algorithm} takes no traced field")
                 raise ConfigError(
                     f"sweep={self.sweep!r} is invalid: axis {axis!r} must look like name=v1,v2 or "
-                    f"name/name=v1/v1,v2/v2 with {among}"
-                    + (f" (unknown {', '.join(repr(n) for n in bad)})" if bad and names_text else ""))
+                    f"name/name=v1/v1,v2/v2 with names among {', '.join(self.sweepable)}"
+                    + (f" ({self._untraced(bad[0])})" if bad and names_text else ""))
             repeated = sorted(seen.intersection(names)) or sorted(
                 {n for n in names if names.count(n) > 1})
             if repeated:
@@ -284,6 +288,19 @@ class _RunConfigMethods:
                                   " (values equal in float32, the dtype the agents compute in, count as one)")
             settings = [{**setting, **point} for setting in settings for point in points]
         return settings
+
+    def _untraced(self, name: str) -> str:
+        """Why a sweep cannot vary `name`: the agents of one program differ only in traced values."""
+        if name not in self.__dataclass_fields__:
+            return f"unknown {name!r}"
+        settings = ALGORITHMS.get(self.algorithm)
+        if name == algorithms.ACTING_NOISE and settings and settings.samples_actions:
+            return f"{name}: {self.algorithm} explores by sampling its actor and takes no acting noise"
+        if owners(name) and self.algorithm not in owners(name):
+            return f"{name}: algorithm={self.algorithm} does not read it"
+        sizes = ("batch_size", "actor_hidden", "critic_hidden", *(settings.size_fields if settings else ()))
+        what = "it sizes the update's arrays" if name in sizes else "it shapes the compiled program"
+        return f"{name}: {what}, and a sweep's agents share one program; vary it across runs instead"
 
     @property
     def acting_actor(self) -> str:

@@ -52,16 +52,17 @@ def untruncated_mask(alive, terminated, discount, tolerance=TRUNCATION_TOLERANCE
     return alive * jnp.maximum(terminated[None, :], far_from_limit[:, None].astype(jnp.float32))
 
 
-def make_evaluator(venv: VectorEnv, policy, discount: float):
-    """Returns pure `evaluate(actor_params, value, key) -> metrics`.
+def make_evaluator(venv: VectorEnv, policy):
+    """Returns pure `evaluate(actor_params, value, key, discount) -> metrics`.
 
     venv.num_envs episodes run from fresh resets for at most venv.episode_length steps with the
     deterministic `policy(actor_params, obs)`; rewards count until each episode terminates.
     `value(obs, action) -> [E]` is the learner's estimate of Q (`Learner.value`; KDAC: the
-    clipped estimate of eqs. 22, 24).
+    clipped estimate of eqs. 22, 24); `discount` the agent's gamma (traced: a sweep may vary it),
+    at which the returns it is compared with are discounted.
     """
 
-    def evaluate(actor_params, value, key):
+    def evaluate(actor_params, value, key, discount):
         state = venv.reset(key).brax_state
 
         def step(carry, _):

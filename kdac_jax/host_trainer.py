@@ -112,7 +112,7 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
             if not alive.any():
                 break
         return episode_metrics(jnp.asarray(rewards), jnp.asarray(alive_steps),
-                               jnp.asarray(terminated), jnp.asarray(q), config.discount)
+                               jnp.asarray(terminated), jnp.asarray(q), carry.hparams["discount"])
 
     return Trainer(init=init, warmup=warmup, train_chunk=train_chunk, compile_chunk=compile_chunk,
                    evaluate=evaluate, compile_evaluate=lambda carry, key: evaluate,  # host loop

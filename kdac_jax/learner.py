@@ -41,8 +41,10 @@ class Learner:
     - `update(state, batch, key, step, hparams) -> (state, metrics)`: one gradient step (the
       trainers scan over it); `step` (a `Step`) says where it is in the run, for schedules (eq.
       23's K, TD3's delay), `hparams` one agent's traced hyperparameters, a dict of float32 scalars
-      named in its declaration's `traced`;
-    - `act(state, obs, key) -> action`: the action that collects experience (with its exploration);
+      named in `algorithms.traced_fields` (the shared learning rates, discount, target smoothing
+      and acting noise, and its declaration's `traced`);
+    - `act(state, obs, key, hparams) -> action`: the action that collects experience (with its
+      exploration, at the agent's traced acting noise where it has one);
     - `policy(actor_params, obs) -> action`: the deterministic policy (evaluation, notebooks);
     - `value(state, obs, action, env_steps, hparams) -> [B]`: the learner's own estimate of
       Q(s, a), what the evaluation compares with the discounted returns obtained (eval/q_bias);
@@ -120,17 +122,18 @@ def deterministic_policy(config, action_size: int) -> Policy:
 
 def deterministic_act(config, policy: Policy) -> Callable:
     """Acting with a deterministic actor: the target actor pi(s; phi-) (the paper's Algorithm 1)
-    or the online one pi(s; phi) (`RunConfig.acting_actor`), plus N(0, sigma^2) noise
-    (`RunConfig.acting_noise`), clipped to the action bounds."""
-    actor, noise_std = config.acting_actor, config.acting_noise
+    or the online one pi(s; phi) (`RunConfig.acting_actor`), plus N(0, sigma^2) noise at the
+    agent's traced sigma (`hparams["explore_noise"]`, `RunConfig.acting_noise`), clipped to the
+    action bounds. The noise is drawn whatever sigma is (a sweep's agents may differ in it, and a
+    run at sigma = 0 shares its program); at sigma = 0 the action is the policy's exactly, as
+    tanh keeps it in [-1, 1]."""
+    actor = config.acting_actor
 
-    def act(state, obs, key):
+    def act(state, obs, key, hparams):
         params = state.target_actor_params if actor == "target" else state.actor_params
         action = policy.apply(params, obs)
-        if noise_std > 0:
-            noise = noise_std * jax.random.normal(key, action.shape)
-            action = jnp.clip(action + noise, -1.0, 1.0)
-        return action
+        noise = hparams["explore_noise"] * jax.random.normal(key, action.shape)
+        return jnp.clip(action + noise, -1.0, 1.0)
 
     return act
 
@@ -152,7 +155,8 @@ def gradient_step(loss_fn, optimizer, params, opt_state, *args):
 
 def adam(config, learning_rate) -> optax.GradientTransformation:
     """Adam at `learning_rate` (a float, or a traced scalar: Adam's state does not depend on it, so
-    an update may build its optimiser at an agent's traced rate): over each parameter array, or with `flat_optimizer` over one flat
+    a learner makes its optimisers' states at the config's rates and steps them at the agent's
+    traced ones, `optimizers`): over each parameter array, or with `flat_optimizer` over one flat
     buffer of all of a network's parameters (`optax.flatten`): its moments are one vector, and one
     elementwise kernel updates every parameter. Adam is elementwise: the values are the same up to
     float32 rounding (XLA fuses the same operations otherwise)."""
@@ -160,13 +164,20 @@ def adam(config, learning_rate) -> optax.GradientTransformation:
     return optax.flatten(optimizer) if config.flat_optimizer else optimizer
 
 
-def polyak(config, params, target_params):
-    """theta- <- xi theta + (1 - xi) theta-, xi = `target_smoothing`; with `flat_optimizer`, over
-    the network's parameters as one flat vector (the same elementwise update)."""
+def optimizers(config, hparams) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
+    """The actor's and the critic's Adam at one agent's traced `actor_lr` and `critic_lr`: made
+    inside the update, so that the rates are arguments of the compiled program, not constants."""
+    return adam(config, hparams["actor_lr"]), adam(config, hparams["critic_lr"])
+
+
+def polyak(config, params, target_params, smoothing):
+    """theta- <- xi theta + (1 - xi) theta-, xi = `smoothing` (the agent's traced
+    `target_smoothing`); with `flat_optimizer`, over the network's parameters as one flat vector
+    (the same elementwise update)."""
     if not config.flat_optimizer:
-        return optax.incremental_update(params, target_params, config.target_smoothing)
+        return optax.incremental_update(params, target_params, smoothing)
     flat, unravel = ravel_pytree(params)
-    return unravel(optax.incremental_update(flat, ravel_pytree(target_params)[0], config.target_smoothing))
+    return unravel(optax.incremental_update(flat, ravel_pytree(target_params)[0], smoothing))
 
 
 def action_saturation(action) -> jax.Array:

@@ -38,8 +38,9 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
 
     With M = `config.num_members` > 1 agents (seeds, and the settings of `config.sweep`) each
     function maps over a leading agent axis of the carry, the keys (`initial_key`) and the
-    metrics; agent m trains with its own traced hyperparameters (`member_hyperparams`; KDAC:
-    k_start, k_end, eta, and eq. 23's T), which the carry holds along that axis. With several
+    metrics; agent m trains with its own traced hyperparameters (`member_hyperparams`: the
+    learning rates, discount, target smoothing, acting noise, the algorithm's own, eq. 23's T),
+    which the carry holds along that axis. With several
     devices the carry is sharded across them (`kdac_jax.sharding`); the functions are the same.
     """
     num_devices = resolve_num_devices(config)
@@ -47,7 +48,7 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     venv = make_vector_env(config)
     eval_venv = dataclasses.replace(venv, num_envs=config.eval_episodes)
     learner = make_learner(config, venv.obs_size, venv.action_size)
-    evaluate_policy = make_evaluator(eval_venv, learner.policy, config.discount)
+    evaluate_policy = make_evaluator(eval_venv, learner.policy)
     agent = make_agent(config, learner, mesh)
     many = config.num_members > 1
 
@@ -101,7 +102,8 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
 
     def agent_evaluate(carry: TrainingCarry, key):
         return evaluate_policy(carry.train_state.actor_params,
-                               lambda obs, action: agent.value(carry, obs, action), key)
+                               lambda obs, action: agent.value(carry, obs, action), key,
+                               carry.hparams["discount"])
 
     def evaluate(carry: TrainingCarry, key):
         on_trace("evaluate")

@@ -27,6 +27,9 @@ OTHER_VALUE = {"num_quantiles": 6, "quantile_head": "monotone", "k_decay": 0.2, 
                "target_kernel": "xla", "target_mlp": "pallas_interpret", "eta": 0.5, "k_start": 0.2,
                "k_end": 0.05}
 """A valid value other than the default for every field that only some algorithms read."""
+SHARED_TRACED_VALUE = {"actor_lr": 1e-3, "critic_lr": 1e-4, "discount": 0.9, "target_smoothing": 0.05,
+                       "explore_noise": 0.3}
+"""A valid value other than the default for every shared field a learner takes traced."""
 ON_A_GPU_ONLY = {"sort_kernel", "target_kernel"}
 """KDAC's kernel choices change nothing on a CPU (tests/test_cuda_sort.py and
 tests/test_fused_target.py test what they choose)."""
@@ -42,7 +45,7 @@ def traced_functions(config) -> str:
     step, hparams = Step.at(env_steps=4), member_hyperparams(config)
     return "\n".join(str(jax.make_jaxpr(f)(*args)) for f, args in (
         (learner.init, (key,)), (learner.update, (state, batch, key, step, hparams)),
-        (learner.act, (state, jnp.zeros((4, 3)), key))))
+        (learner.act, (state, jnp.zeros((4, 3)), key, hparams))))
 
 
 def small(algorithm: str) -> RunConfig:
@@ -69,9 +72,15 @@ def test_the_table_is_what_the_learner_reads(algorithm):
     for field in set(fields.owns) - set(fields.traced) - ON_A_GPU_ONLY:
         changed = dataclasses.replace(base, **{field: OTHER_VALUE[field]})
         assert traced_functions(changed) != reference, field
-    for field in fields.traced:  # these reach the learner as the agent's hparams
-        assert member_hyperparams(dataclasses.replace(base, **{field: OTHER_VALUE[field]}))[field] \
-            == pytest.approx(OTHER_VALUE[field])
+    # the traced fields, its own and the shared ones, reach the learner as the agent's hparams:
+    # another value traces the same functions (the program is shared) and changes the hparams
+    values = {**OTHER_VALUE, **SHARED_TRACED_VALUE}
+    assert set(base.sweepable) == set(fields.traced) | set(algorithms.SHARED_TRACED) | (
+        set() if fields.samples_actions else {"explore_noise"})
+    for field in base.sweepable:
+        changed = dataclasses.replace(base, **{field: values[field]})
+        assert member_hyperparams(changed)[field] == pytest.approx(values[field]), field
+        assert traced_functions(changed) == reference, field
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -98,7 +107,8 @@ def test_an_env_presets_kdac_values_are_dropped_for_another_algorithm_and_kept_f
 def traced_act(config) -> str:
     learner = algorithms.make_learner(config, 3, 2)
     key = jax.random.PRNGKey(0)
-    return str(jax.make_jaxpr(learner.act)(learner.init(key), jnp.zeros((4, 3)), key))
+    return str(jax.make_jaxpr(learner.act)(learner.init(key), jnp.zeros((4, 3)), key,
+                                           member_hyperparams(config)))
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)

@@ -302,7 +302,7 @@ def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     first, second = learner.policy(state.actor_params, obs), learner.policy(state.actor_params, obs)
     np.testing.assert_array_equal(first, second)
     assert first.shape == (B, ACT) and float(jnp.max(jnp.abs(first))) <= 1.0
-    acted = [learner.act(state, obs, jax.random.PRNGKey(k)) for k in (1, 2)]
+    acted = [learner.act(state, obs, jax.random.PRNGKey(k), member_hyperparams(config)) for k in (1, 2)]
     assert float(jnp.max(jnp.abs(acted[0]))) <= 1.0
     assert bool(jnp.any(acted[0] != acted[1]))  # exploration: noise or sampling
     assert learner.value(state, obs, first, jnp.int32(0), {}).shape == (B,)

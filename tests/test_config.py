@@ -169,8 +169,9 @@ def test_an_algorithms_acting_defaults_and_refusals():
     with pytest.raises(ConfigError, match=r"act_with='target' is invalid: must be online or auto for "
                                           r"algorithm=tqc"):
         make_config({"algorithm": "tqc", "act_with": "target"})
-    with pytest.raises(ConfigError, match=r"sweep='eta=0.1,1' is invalid: .*algorithm=ddpg takes "
-                                          r"no traced field"):
+    with pytest.raises(ConfigError, match=r"sweep='eta=0.1,1' is invalid: .*names among actor_lr, "
+                                          r"critic_lr, discount, target_smoothing, explore_noise "
+                                          r"\(eta: algorithm=ddpg does not read it\)"):
         make_config({"algorithm": "ddpg", "sweep": "eta=0.1,1"})
     with pytest.raises(ConfigError, match=r"policy_delay=0 is invalid: must be a positive integer"):
         make_config({"algorithm": "td3", "policy_delay": 0})

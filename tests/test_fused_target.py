@@ -14,6 +14,7 @@ import pytest
 from kdac_jax import losses
 from kdac_jax.algorithms import kdac
 from kdac_jax.kernels import cuda_ffi, fused_target
+from kdac_jax.agent import member_hyperparams
 from kdac_jax.config import ConfigError, make_config
 
 from conftest import np_boltzmann
@@ -155,7 +156,7 @@ def test_update_with_the_kernel_equals_the_xla_update():
         state = lrn.init(jax.random.PRNGKey(1))
         targets.append(jax.jit(lrn.bellman_target)(state.target_actor_params,
                                                     state.target_critic_params, batch,
-                                                    jax.random.PRNGKey(2), cfg.eta))
+                                                    jax.random.PRNGKey(2), member_hyperparams(cfg)))
     np.testing.assert_allclose(targets[1], targets[0], rtol=1e-6, atol=1e-6)
 
 

@@ -9,6 +9,7 @@ import optax
 import pytest
 
 from kdac_jax import losses
+from kdac_jax.agent import member_hyperparams
 from kdac_jax.algorithms.kdac import make_kdac as make_learner, sample_mc_actions
 
 from conftest import critic_updates, np_target, random_transitions, tiny_config
@@ -54,7 +55,7 @@ def test_bellman_target_equals_per_sample_loop(setup):
     actor, critic = learner.policy.module, learner.critic
     key = jax.random.PRNGKey(3)
     got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key,
-                                 config.eta)
+                                 member_hyperparams(config))
 
     key_s, key_next = jax.random.split(key)
     mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean, std=config.mc_noise_std,
@@ -76,7 +77,7 @@ def test_no_kl_ablation_target(setup):
     learner = make_learner(dataclasses.replace(config, kl_regularization=False), OBS, ACT)
     actor, critic = learner.policy.module, learner.critic
     got = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch,
-                                 jax.random.PRNGKey(0), config.eta)
+                                 jax.random.PRNGKey(0), member_hyperparams(config))
     q_next = critic.apply(state.target_critic_params, batch.next_obs,
                           actor.apply(state.target_actor_params, batch.next_obs))
     want = losses.distributional_td_target(q_next, batch.reward,
@@ -87,7 +88,7 @@ def test_no_kl_ablation_target(setup):
 def test_critic_gradient_only_through_current_critic(setup):
     config, learner, state, batch = setup
     grads = jax.grad(lambda c, ta, tc: learner.critic_loss(c, ta, tc, batch, jax.random.PRNGKey(0),
-                                                           1, config.eta)[0], argnums=(0, 1, 2))(
+                                                           1, member_hyperparams(config))[0], argnums=(0, 1, 2))(
         state.critic_params, state.target_actor_params, state.target_critic_params)
     g_critic, g_target_actor, g_target_critic = grads
     assert tree_all(lambda g: jnp.all(g == 0), g_target_actor)
@@ -104,10 +105,10 @@ def test_actor_gradient_only_through_actor(setup):
     # The update leaves the critic exactly where the critic step alone puts it: the actor loss
     # never moves psi, and the actor step uses the already updated critic.
     key = jax.random.PRNGKey(5)
-    new_state, _ = jax.jit(learner.step)(state, batch, key, 1, config.eta)
+    new_state, _ = jax.jit(learner.step)(state, batch, key, 1, member_hyperparams(config))
     c_grads = jax.grad(lambda c: learner.critic_loss(c, state.target_actor_params,
                                                      state.target_critic_params, batch, key, 1,
-                                                     config.eta)[0])(
+                                                     member_hyperparams(config))[0])(
         state.critic_params)
     c_updates, _ = optax.adam(config.critic_lr).update(c_grads, state.critic_opt_state)
     critic_params = optax.apply_updates(state.critic_params, c_updates)
@@ -130,25 +131,26 @@ def test_actor_gradient_only_through_actor(setup):
 @pytest.mark.parametrize("head", ["free", "monotone"])
 def test_update_decreases_critic_loss_on_fixed_batch(setup, head):
     config, _, _, batch = setup
-    learner = make_learner(dataclasses.replace(config, critic_lr=1e-3, quantile_head=head), OBS, ACT)
+    config = dataclasses.replace(config, critic_lr=1e-3, quantile_head=head)
+    learner = make_learner(config, OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
     update = jax.jit(learner.step)
     key = jax.random.PRNGKey(7)
     first = None
     for _ in range(100):
-        state, metrics = update(state, batch, key, 1, config.eta)
+        state, metrics = update(state, batch, key, 1, member_hyperparams(config))
         first = float(metrics["critic_loss"]) if first is None else first
     assert float(metrics["critic_loss"]) < 0.5 * first
     assert np.isfinite(float(metrics["actor_loss"]))
 
 
 def test_update_serves_changing_k_without_retrace(setup):
-    _, learner, state, batch = setup
+    config, learner, state, batch = setup
     traces = []
 
     def counted(state, batch, key, k):
         traces.append(1)
-        return learner.step(state, batch, key, k, 1.0)
+        return learner.step(state, batch, key, k, member_hyperparams(config))
 
     update = jax.jit(counted)
     for k in range(0, 8):
@@ -165,7 +167,8 @@ def test_bfloat16_target_pass_is_close_to_float32(setup):
     for dtype in ("float32", "bfloat16"):
         learner = make_learner(dataclasses.replace(config, target_dtype=dtype), OBS, ACT)
         targets[dtype] = learner.bellman_target(state.target_actor_params,
-                                                state.target_critic_params, batch, key, config.eta)
+                                                state.target_critic_params, batch, key,
+                                                member_hyperparams(config))
     assert targets["bfloat16"].dtype == jnp.float32
     error = jnp.linalg.norm(targets["bfloat16"] - targets["float32"]) / jnp.linalg.norm(
         targets["float32"])
@@ -204,17 +207,18 @@ def test_monotone_head_skips_every_sort_and_matches_the_sorting_equations(monoto
                      np.asarray(batch.reward), config.discount * (1 - np.asarray(batch.terminated)),
                      config.eta)
     target = learner.bellman_target(state.target_actor_params, state.target_critic_params, batch, key,
-                                 config.eta)
+                                    member_hyperparams(config))
     np.testing.assert_allclose(target, want, rtol=1e-4, atol=1e-5)
     # the loss and Q_clip equal the sorting versions exactly: the outputs come ascending
     quantiles = critic.apply(state.critic_params, batch.obs, batch.action)
     loss, _ = learner.critic_loss(state.critic_params, state.target_actor_params,
-                                  state.target_critic_params, batch, key, k, config.eta)
+                                  state.target_critic_params, batch, key, k,
+                                  member_hyperparams(config))
     np.testing.assert_array_equal(loss, losses.clipped_quantile_huber_loss(quantiles, target, k))
     np.testing.assert_array_equal(learner.q_clip(state.critic_params, batch.obs, batch.action, k),
                                   losses.clipped_mean(quantiles, k))
     # no sort left in the compiled update; the free head's update has them
-    jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.step)(st, batch, key, k, config.eta))
+    jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.step)(st, batch, key, k, member_hyperparams(config)))
     assert "sort" not in jaxpr(learner, state)
     free = make_learner(dataclasses.replace(config, quantile_head="free"), OBS, ACT)
     assert "sort" in jaxpr(free, free.init(jax.random.PRNGKey(0)))

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from kdac_jax.agent import member_hyperparams
 from kdac_jax.algorithms import kdac
 from kdac_jax.config import ConfigError, RunConfig, make_config
 from kdac_jax.kernels import pallas_target
@@ -198,7 +199,7 @@ def test_the_update_takes_no_gradient_through_the_kernel():
     batch = random_transitions(jax.random.PRNGKey(1), config.batch_size, 2, 2)
     grads = jax.jit(jax.grad(lambda p: learner.critic_loss(
         p, state.target_actor_params, state.target_critic_params, batch, jax.random.PRNGKey(2), 1,
-        1.0)[0]))(state.critic_params)
+        member_hyperparams(config))[0]))(state.critic_params)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
     assert any(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(grads))
 

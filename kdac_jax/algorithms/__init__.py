@@ -16,6 +16,10 @@ DEFAULT_ALGORITHM = kdac_settings.SETTINGS.name
 """The algorithm of a config that names none: the paper's."""
 AUTO_FIELDS = ("act_with", "explore_noise")
 """The shared fields whose auto default an algorithm may give its own value (`defaults`)."""
+SHARED_TRACED = ("actor_lr", "critic_lr", "discount", "target_smoothing")
+"""The shared fields every learner takes traced (`traced_fields`)."""
+ACTING_NOISE = "explore_noise"
+"""The shared field a learner with a deterministic actor takes traced: its acting noise."""
 _composed: set[str] = set()
 """The fields the config's RunConfig was composed of, once it is (`declared_fields`)."""
 
@@ -89,6 +93,14 @@ def _resolved(hook):
 def of(config) -> AlgorithmSettings:
     """The run's algorithm (`config.algorithm`, validated by the config)."""
     return ALGORITHMS[config.algorithm]
+
+
+def traced_fields(name: str) -> tuple[str, ...]:
+    """The fields algorithm `name`'s learner takes traced, which a sweep may vary: the shared
+    learning rates, discount and target smoothing, the acting noise of a deterministic actor (one
+    that `samples_actions` takes none), then its declaration's own `traced`."""
+    settings = ALGORITHMS[name]
+    return (*SHARED_TRACED, *(() if settings.samples_actions else (ACTING_NOISE,)), *settings.traced)
 
 
 def make_learner(config, obs_size: int, action_size: int):

@@ -3,7 +3,8 @@ Polyak, at the K of eq. 23 for the run's step count and the temperature eta of e
 
 Gradient flow: the critic loss differentiates only the current critic psi (the target uses psi- and
 phi- under stop_gradient); the actor loss differentiates only the actor phi through the updated critic.
-Hyperparameters traced per agent (a sweep may vary them): k_start, k_end, eta.
+Hyperparameters traced per agent (a sweep may vary them): k_start, k_end, eta, mc_noise_std and
+huber_kappa, beside the shared learning rates, discount, target smoothing and acting noise.
 """
 
 import dataclasses
@@ -17,8 +18,8 @@ from kdac_jax.algorithms.kdac_settings import unclipped_from
 from kdac_jax.config import setting_label
 from kdac_jax.kernels import cuda_sort, fused_target, pallas_target
 from kdac_jax.learner import (adam, ActorCriticState, Learner, Policy, action_saturation,
-                              actor_critic_finite_parts, deterministic_act,
-                              deterministic_policy, gradient_step, init_actor_critic, polyak, Step)
+                              actor_critic_finite_parts, deterministic_act, deterministic_policy,
+                              gradient_step, init_actor_critic, optimizers, polyak, Step)
 from kdac_jax.networks import QuantileCritic, monotone_quantiles
 from kdac_jax.replay_buffer import Transition
 
@@ -30,8 +31,10 @@ def monotone_head(config) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class KDAC:
-    """KDAC's pure functions at an explicit K (`num_clipped`) and eta; `make_learner` wraps them
-    into the trainers' `Learner` with eq. 23's schedule."""
+    """KDAC's pure functions at an explicit K (`num_clipped`) and one agent's traced
+    hyperparameters (`hparams`: eta, mc_noise_std, huber_kappa, the learning rates, discount and
+    target smoothing; `agent.member_hyperparams`); `make_learner` wraps them into the trainers'
+    `Learner` with eq. 23's schedule."""
 
     init: Callable
     step: Callable
@@ -161,20 +164,19 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
     actor = policy.module
     critic = QuantileCritic(config.num_quantiles, tuple(config.critic_hidden),
                             config.critic_layer_norm, monotone_head(config), config.matmul_dtype)
-    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
     sort = quantile_sort(config)
     kl_target = kl_target_from_pass(config, sort) if config.kl_regularization else None
     critic_at_samples = target_critic_pass(config, critic) if config.kl_regularization else None
 
-    def bellman_target(target_actor_params, target_critic_params, batch: Transition, key, eta):
-        discount = config.discount * (1.0 - batch.terminated)
+    def bellman_target(target_actor_params, target_critic_params, batch: Transition, key, hparams):
+        discount = hparams["discount"] * (1.0 - batch.terminated)
         next_action = actor.apply(target_actor_params, batch.next_obs)
         if not config.kl_regularization:
             q_next = critic.apply(target_critic_params, batch.next_obs, next_action)
             return losses.distributional_td_target(q_next, batch.reward, discount, sort)
         key_s, key_next = jax.random.split(key)
         mc = dict(num_samples=config.mc_samples, mean=config.mc_noise_mean,
-                  std=config.mc_noise_std, clip=config.mc_clip_actions)
+                  std=hparams["mc_noise_std"], clip=config.mc_clip_actions)
         # One target-critic pass for both states: rows [0, B) hold s with a and the n actions
         # sampled around a, rows [B, 2B) hold s' with a' and the n actions sampled around a'.
         # Column 0 of the s' rows is not in eq. 25; it costs 1 / (2n + 2) more rows and lets one
@@ -185,18 +187,18 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
                                   jnp.concatenate([anchors(batch.action, key_s),
                                                    anchors(next_action, key_next)]))
         with jax.named_scope("target_sort_boltzmann"):
-            return kl_target(q, batch.reward, discount, eta)
+            return kl_target(q, batch.reward, discount, hparams["eta"])
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, key, num_clipped,
-                    eta):
+                    hparams):
         with jax.named_scope("bellman_target"):
             target = jax.lax.stop_gradient(
-                bellman_target(target_actor_params, target_critic_params, batch, key, eta))
+                bellman_target(target_actor_params, target_critic_params, batch, key, hparams))
         with jax.named_scope("online_critic"):
             quantiles = critic.apply(critic_params, batch.obs, batch.action)
         with jax.named_scope("quantile_loss"):
             loss = losses.clipped_quantile_huber_loss(quantiles, target, num_clipped,
-                                                        config.huber_kappa, sort)
+                                                        hparams["huber_kappa"], sort)
         return loss, {"target_mean": jnp.mean(target)}
 
     def q_clip(critic_params, obs, action, num_clipped):
@@ -208,17 +210,21 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
         q = q_clip(critic_params, obs, action, num_clipped)
         return -jnp.mean(q), {"q_clip": jnp.mean(q), "action_saturation": action_saturation(action)}
 
-    def init(key) -> ActorCriticState:
-        return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size)
+    def init(key) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
+        return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),
+                                 adam(config, config.critic_lr), obs_size, action_size)
 
-    def step(state: ActorCriticState, batch: Transition, key, num_clipped, eta):
-        """One gradient step at K = `num_clipped` and temperature `eta` (both may be traced: the
-        agents of a sweep differ in them)."""
+    def step(state: ActorCriticState, batch: Transition, key, num_clipped, hparams):
+        """One gradient step at K = `num_clipped` and one agent's `hparams` (both may be traced:
+        the agents of a sweep differ in them)."""
+        actor_opt, critic_opt = optimizers(config, hparams)
+        smoothing = hparams["target_smoothing"]
         # the named scopes label the compiled ops for profiles (bench/profile_update.py)
         with jax.named_scope("critic_update"):
             c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
                 critic_loss, critic_opt, state.critic_params, state.critic_opt_state,
-                state.target_actor_params, state.target_critic_params, batch, key, num_clipped, eta)
+                state.target_actor_params, state.target_critic_params, batch, key, num_clipped,
+                hparams)
 
         with jax.named_scope("actor_update"):
             a_loss, a_aux, actor_params, actor_opt_state = gradient_step(
@@ -228,8 +234,9 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
         with jax.named_scope("target_update"):
             state = state.replace(
                 actor_params=actor_params, critic_params=critic_params,
-                target_actor_params=polyak(config, actor_params, state.target_actor_params),
-                target_critic_params=polyak(config, critic_params, state.target_critic_params),
+                target_actor_params=polyak(config, actor_params, state.target_actor_params, smoothing),
+                target_critic_params=polyak(config, critic_params, state.target_critic_params,
+                                            smoothing),
                 actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
         return state, metrics
@@ -244,7 +251,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
 
     def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
         num_clipped = clipped_at(config, step.env_steps, hparams)
-        state, metrics = kdac.step(state, batch, key, num_clipped, hparams["eta"])
+        state, metrics = kdac.step(state, batch, key, num_clipped, hparams)
         return state, {**metrics, "num_clipped": num_clipped}
 
     def value(state: ActorCriticState, obs, action, env_steps, hparams):

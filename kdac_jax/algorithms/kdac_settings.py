@@ -131,18 +131,23 @@ def _target_mlp_fits(config):
     return None
 
 
-def _eta_swept_with_kl(config):
-    if not config.kl_regularization and any("eta" in s for s in config.sweep_settings()):
-        return "sweep", "eta has no effect with kl_regularization false"
+def _target_fields_swept_with_kl(config):
+    """eta (eq. 27) and mc_noise_std (eq. 26) shape only the KL-regularised target."""
+    swept = {name for setting in config.sweep_settings() for name in setting}
+    for name in ("eta", "mc_noise_std"):
+        if not config.kl_regularization and name in swept:
+            return "sweep", f"{name} has no effect with kl_regularization false"
     return None
 
 
 SETTINGS = AlgorithmSettings(
     name="kdac", title="KDAC (the paper's): target, clipping and Monte-Carlo samples (eqs. 17-29)",
     learner="kdac_jax.algorithms.kdac:make_learner", policy="kdac_jax.algorithms.kdac:make_policy",
-    fields=KdacFields, traced=("k_start", "k_end", "eta"), size_fields=("num_quantiles", "mc_samples"),
+    fields=KdacFields, traced=("k_start", "k_end", "eta", "mc_noise_std", "huber_kappa"),
+    size_fields=("num_quantiles", "mc_samples"),
     defaults={"act_with": "target", "explore_noise": 0.0},  # Algorithm 1: the target actor, no noise
-    checks=(_clipping_decays, _sort_kernel_fits, _target_kernel_fits, _target_mlp_fits, _eta_swept_with_kl),
+    checks=(_clipping_decays, _sort_kernel_fits, _target_kernel_fits, _target_mlp_fits,
+            _target_fields_swept_with_kl),
     start_warnings="kdac_jax.algorithms.kdac:start_warnings",
     start_notes="kdac_jax.algorithms.kdac:start_notes",
     cuda_kernels="kdac_jax.algorithms.kdac:cuda_kernels")

@@ -23,7 +23,7 @@ import optax
 from flax import struct
 
 from kdac_jax.learner import (adam, Learner, Policy, Step, action_saturation, adam_step,
-                              gradient_step, polyak)
+                              gradient_step, optimizers, polyak)
 from kdac_jax.networks import CriticEnsemble, GaussianActor, sample_squashed
 from kdac_jax.replay_buffer import Transition
 
@@ -74,8 +74,9 @@ def squashed_sample(policy: Policy, actor_params, obs, key):
 
 
 def sampling_act(policy: Policy):
-    """Acting by sampling the policy (a stochastic actor's exploration): `act(state, obs, key)`."""
-    return lambda state, obs, key: squashed_sample(policy, state.actor_params, obs, key)[0]
+    """Acting by sampling the policy (a stochastic actor's exploration, with no acting noise to
+    trace): `act(state, obs, key, hparams)`."""
+    return lambda state, obs, key, hparams: squashed_sample(policy, state.actor_params, obs, key)[0]
 
 
 def temperature_step(alpha_opt, log_alpha, alpha_opt_state, log_prob, target_entropy):
@@ -104,8 +105,6 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
     policy = make_policy(config, action_size)
     critic = soft.module
     target_entropy = -float(action_size)
-    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
-    alpha_opt = adam(config, config.alpha_lr)  # its state only: the update steps at the traced alpha_lr
 
     sample = lambda actor_params, obs, key: squashed_sample(policy, actor_params, obs, key)
 
@@ -116,15 +115,17 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
         log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
         return SoftState(actor_params=actor_params, critic_params=critic_params,
                          target_critic_params=critic_params, log_alpha=log_alpha,
-                         actor_opt_state=actor_opt.init(actor_params),
-                         critic_opt_state=critic_opt.init(critic_params),
-                         alpha_opt_state=alpha_opt.init(log_alpha))
+                         # Adam's states do not depend on the rates: the update steps at the
+                         # agent's traced actor_lr, critic_lr and alpha_lr
+                         actor_opt_state=adam(config, config.actor_lr).init(actor_params),
+                         critic_opt_state=adam(config, config.critic_lr).init(critic_params),
+                         alpha_opt_state=adam(config, config.alpha_lr).init(log_alpha))
 
-    def critic_loss(critic_params, state: SoftState, batch: Transition, key):
+    def critic_loss(critic_params, state: SoftState, batch: Transition, key, discount):
         next_action, next_log_prob = sample(state.actor_params, batch.next_obs, key)
         target = jax.lax.stop_gradient(soft.target(
             critic.apply(state.target_critic_params, batch.next_obs, next_action), next_log_prob,
-            jnp.exp(state.log_alpha), batch.reward, config.discount * (1.0 - batch.terminated),
+            jnp.exp(state.log_alpha), batch.reward, discount * (1.0 - batch.terminated),
             jax.random.fold_in(key, 1)))  # the target's own key; `key` samples a' as before
         q = critic.apply(critic_params, batch.obs, batch.action)
         return soft.loss(q, target), {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
@@ -136,9 +137,10 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
 
     def update(state: SoftState, batch: Transition, key, step: Step, hparams):
         critic_key, actor_key = jax.random.split(key)
+        actor_opt, critic_opt = optimizers(config, hparams)
         c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
             critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch,
-            critic_key)
+            critic_key, hparams["discount"])
         alpha = jnp.exp(state.log_alpha)
         a_loss, (log_prob, action), actor_params, actor_opt_state = gradient_step(
             actor_loss, actor_opt, state.actor_params, state.actor_opt_state, critic_params, alpha,
@@ -147,7 +149,8 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
                                                       state.alpha_opt_state, log_prob, target_entropy)
         state = state.replace(
             actor_params=actor_params, critic_params=critic_params,
-            target_critic_params=polyak(config, critic_params, state.target_critic_params),
+            target_critic_params=polyak(config, critic_params, state.target_critic_params,
+                                        hparams["target_smoothing"]),
             log_alpha=log_alpha, actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state)
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha,

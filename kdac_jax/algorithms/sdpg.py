@@ -24,7 +24,8 @@ import jax.numpy as jnp
 from kdac_jax import losses
 from kdac_jax.learner import (adam, ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, deterministic_act,
-                              deterministic_policy, gradient_step, init_actor_critic, polyak, Step)
+                              deterministic_policy, gradient_step, init_actor_critic, optimizers,
+                              polyak, Step)
 from kdac_jax.networks import QuantileCritic
 from kdac_jax.replay_buffer import Transition
 
@@ -56,22 +57,21 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     n = config.num_quantiles
     critic = QuantileCritic(1, tuple(config.critic_hidden), config.critic_layer_norm,
                             matmul_dtype=config.matmul_dtype)
-    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
-
     def generate(params, obs, action, key):
         """n return samples per state-action, [B, n], from fresh N(0, 1) noise."""
         noise = jax.random.normal(key, (*action.shape[:-1], n))
         return critic.apply(params, obs[:, None, :], noise_input(action, noise))[..., 0]
 
     def init(key) -> ActorCriticState:  # the critic's second input block is the action and noise
-        return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size + 1)
+        return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),  # rate-free states
+                                 adam(config, config.critic_lr), obs_size, action_size + 1)
 
     def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key, hparams):
         target_key, online_key = jax.random.split(key)
         next_action = policy.apply(state.target_actor_params, batch.next_obs)
         target = jax.lax.stop_gradient(sample_target(
             generate(state.target_critic_params, batch.next_obs, next_action, target_key),
-            batch.reward, config.discount * (1.0 - batch.terminated)))
+            batch.reward, hparams["discount"] * (1.0 - batch.terminated)))
         samples = generate(critic_params, batch.obs, batch.action, online_key)
         loss = losses.clipped_quantile_huber_loss(samples, target, 0, hparams["huber_kappa"])  # traced
         return loss, {"q_mean": jnp.mean(samples), "target_mean": jnp.mean(target)}
@@ -83,6 +83,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
 
     def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
         critic_key, actor_key = jax.random.split(key)
+        actor_opt, critic_opt = optimizers(config, hparams)
         c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
             critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch,
             critic_key, hparams)
@@ -92,8 +93,10 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         state = state.replace(
             actor_params=actor_params, actor_opt_state=actor_opt_state,
             critic_params=critic_params, critic_opt_state=critic_opt_state,
-            target_actor_params=polyak(config, actor_params, state.target_actor_params),
-            target_critic_params=polyak(config, critic_params, state.target_critic_params))
+            target_actor_params=polyak(config, actor_params, state.target_actor_params,
+                                       hparams["target_smoothing"]),
+            target_critic_params=polyak(config, critic_params, state.target_critic_params,
+                                        hparams["target_smoothing"]))
         return state, {"critic_loss": c_loss, "actor_loss": a_loss, **c_aux, **a_aux}
 
     def value(state: ActorCriticState, obs, action, env_steps, hparams):

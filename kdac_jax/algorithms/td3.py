@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from kdac_jax.learner import (adam, ActorCriticState, Learner, action_saturation,
-                              actor_critic_finite_parts, adam_step,
-                              deterministic_act, deterministic_policy, gradient_step,
-                              init_actor_critic, polyak, Step)
+                              actor_critic_finite_parts, adam_step, deterministic_act,
+                              deterministic_policy, gradient_step, init_actor_critic, optimizers,
+                              polyak, Step)
 from kdac_jax.networks import CriticEnsemble
 from kdac_jax.replay_buffer import Transition
 
@@ -50,10 +50,9 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
     critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm,
                             config.matmul_dtype)
     q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
-    actor_opt, critic_opt = adam(config, config.actor_lr), adam(config, config.critic_lr)
-
-    def init(key) -> ActorCriticState:
-        return init_actor_critic(key, policy, critic, actor_opt, critic_opt, obs_size, action_size)
+    def init(key) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
+        return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),
+                                 adam(config, config.critic_lr), obs_size, action_size)
 
     def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key, hparams):
         next_action = policy.apply(state.target_actor_params, batch.next_obs)
@@ -61,7 +60,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
             next_action = smoothed_action(key, next_action, hparams["policy_noise"], hparams["noise_clip"])
         target = jax.lax.stop_gradient(clipped_double_q_target(
             q_values(state.target_critic_params, batch.next_obs, next_action), batch.reward,
-            config.discount * (1.0 - batch.terminated)))
+            hparams["discount"] * (1.0 - batch.terminated)))
         q = q_values(critic_params, batch.obs, batch.action)
         return twin_critic_loss(q, target), {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
 
@@ -71,6 +70,8 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
         return -jnp.mean(q), {"action_saturation": action_saturation(action)}
 
     def update(state: ActorCriticState, batch: Transition, key, step: Step, hparams):
+        actor_opt, critic_opt = optimizers(config, hparams)
+        smoothing = hparams["target_smoothing"]
         c_loss, c_aux, critic_params, critic_opt_state = gradient_step(
             critic_loss, critic_opt, state.critic_params, state.critic_opt_state, state, batch, key,
             hparams)
@@ -85,8 +86,9 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
                                                       state.actor_params)
             return state.replace(
                 actor_params=actor_params, actor_opt_state=actor_opt_state,
-                target_actor_params=polyak(config, actor_params, state.target_actor_params),
-                target_critic_params=polyak(config, state.critic_params, state.target_critic_params))
+                target_actor_params=polyak(config, actor_params, state.target_actor_params, smoothing),
+                target_critic_params=polyak(config, state.critic_params, state.target_critic_params,
+                                            smoothing))
 
         # on the step count every agent shares: one side runs, also with agents vmapped (`Step`)
         delayed = step.grad_steps % policy_delay == policy_delay - 1
