@@ -24,7 +24,7 @@ train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
   cp "$dir/metrics.jsonl" "$out/$name.metrics.jsonl" 2>/dev/null; cp "$dir/summary.json" "$out/$name.summary.json" 2>/dev/null; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
 # lease: the default chunk, Brax SAC beside it, each speed option, then the update-only variants
-sections=${sections//lease/kdac_64 pallas_64 pallas_bf16_64 pallas_tests flat_64 sac_64 bf16_64 monotone_64 update}
+sections=${sections//lease/kdac_64 pallas_64 pallas_bf16_64 pallas_tests flat_64 sac_64 bf16_64 monotone_64 update sweep_sac}
 for s in $sections; do
   case $s in
     env) run env 240 env_throughput.py --envs ant,halfcheetah,walker2d --num_envs 64,1024,4096 --steps 200 ;;
@@ -33,6 +33,8 @@ for s in $sections; do
     kdac_sac_1024) run kdac_sac_1024 200 train_throughput.py --env ant --num_envs 1024 --updates_per_env_step 16 --chunk_env_steps 100 --seconds 15 --sac_epoch_vec_steps 100 ;;
     update) run update 260 update_variants.py --updates 1000 ;;  # update only, paper sizes, fp32 + bf16 target
     seeds) for n in 1 3 5; do run "seeds_$n" 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --num_seeds "$n"; done ;;  # per-agent rate
+    sweep_sac) run sac_one_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos sac  # M agents in one program against M runs:
+      run sac_sweep9_64 200 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos sac --num_seeds 3 --sweep "actor_lr/critic_lr=1e-4/1e-4,3e-4/3e-4,1e-3/1e-3" ;;  # 3 rates x 3 seeds
     sweep_clip) run sweep_clip 200 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --num_seeds 3 --sweep "k_start/k_end=0.1/0.01,0/0" ;;  # KDAC + no-clip, 6 agents
     sort_kernel) run sort_kernel 150 sort_kernel.py ;;  # the CUDA row sort: same results as jnp.sort, then its time
     fused_target) run fused_target 150 fused_target.py ;;  # the fused target kernel: same results as XLA, then its time

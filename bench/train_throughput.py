@@ -88,8 +88,8 @@ def main():
     parser.add_argument("--seconds", type=float, default=20.0, help="steady-state timing budget")
     parser.add_argument("--sac_epoch_vec_steps", type=int, default=200)
     parser.add_argument("--num_devices", type=int, default=1, help="devices KDAC shards across")
-    parser.add_argument("--num_seeds", type=int, default=1, help="KDAC agents vmapped in one program")
-    parser.add_argument("--sweep", default="", help="KDAC sweep settings (train.py's --sweep)")
+    parser.add_argument("--num_seeds", type=int, default=1, help="agents (seeds) vmapped in one program")
+    parser.add_argument("--sweep", default="", help="sweep settings, crossed with the seeds (train.py's --sweep)")
     parser.add_argument("--algos", default="kdac,brax_sac",
                         help="comma-separated: brax_sac and our trainer's algorithms (kdac, ddpg, td3, sac, tqc)")
     add_set_argument(parser, "further config fields of our trainer, e.g. quantile_head=monotone")

@@ -49,7 +49,7 @@ def time_updates(learner, batches, num_clipped, hparams, repeats, unroll=1, trac
         body = lambda s, xs: (learner.step(s, xs[0], xs[1], num_clipped, hparams)[0], None)
         return jax.lax.scan(body, state, (batches, keys), unroll=unroll)[0]
 
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), hparams)
     compiled, compile_s = timed_compile(jax.jit(run), state)
     state = jax.block_until_ready(compiled(state))
     times = []

@@ -96,8 +96,8 @@ class Agent:
     """The env-independent agent, shared by the MJX and the host trainers: how it acts, stores and
     learns.
 
-    - `init(key, learner_key, env_state) -> carry`: fresh networks (from `learner_key`) and an
-      empty buffer; `key` becomes the carry's key;
+    - `init(key, learner_key, env_state, hparams) -> carry`: fresh networks (from `learner_key`,
+      with the agent's traced start values) and an empty buffer; `key` becomes the carry's key;
     - `random_action(carry) -> (key, action)`: uniform in [-1, 1] (warmup);
     - `act(carry, obs) -> (key, action, update_key)`: the learner's acting policy (`Learner.act`);
     (both return the carry's next key rather than the carry: on the host path a jitted function
@@ -122,9 +122,9 @@ class Agent:
 def make_agent(config, learner: Learner, mesh=None) -> Agent:
     action_size = learner.action_size
 
-    def init(key, learner_key, env_state) -> TrainingCarry:
+    def init(key, learner_key, env_state, hparams) -> TrainingCarry:
         return TrainingCarry(
-            train_state=learner.init(learner_key),
+            train_state=learner.init(learner_key, hparams),
             buffer=replay_buffer.init_buffer(config.buffer_size, learner.obs_size, action_size),
             env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32))
 

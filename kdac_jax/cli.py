@@ -91,7 +91,7 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
     foreign = set(config_lib.foreign_fields(algorithm)) if algorithm in config_lib.ALGORITHMS else set()
     env, algorithm = env or defaults.env, algorithm or defaults.algorithm
     preset = _preset(config_lib.preset_path(env))
-    traced = config_lib.ALGORITHMS[algorithm].traced if algorithm in config_lib.ALGORITHMS else ()
+    traced = config_lib.algorithms.traced_fields(algorithm) if algorithm in config_lib.ALGORITHMS else ()
     groups = {}
     for name in config_lib.field_names():
         title = dict((first, title) for title, first in HELP_GROUPS).get(name)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kdac_jax.agent import (CompiledChunk, Trainer, TrainingCarry, chunk_metrics, ignore_trace,
-                            make_agent, with_hyperparams)
+                            make_agent, member_hyperparams, with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.evaluation import episode_metrics
 from kdac_jax.host_envs import HostVectorEnv
@@ -51,7 +51,8 @@ def make_host_train(config, on_trace=ignore_trace) -> Trainer:
     def init(key) -> TrainingCarry:
         key, learner_key, _ = jax.random.split(key, 3)
         venv.reset(config.seed)
-        return with_hyperparams(jax.jit(agent.init)(key, learner_key, None), config)  # one agent
+        hparams = member_hyperparams(config)  # one agent
+        return with_hyperparams(jax.jit(agent.init)(key, learner_key, None, hparams), config)
 
     def warmup(carry: TrainingCarry) -> TrainingCarry:
         on_trace("warmup")

@@ -37,7 +37,8 @@ class Policy:
 class Learner:
     """The pure functions of one algorithm, as the trainers use them.
 
-    - `init(key) -> state`;
+    - `init(key, hparams) -> state`: fresh networks and optimiser states, and the start values
+      that come from the agent's traced hyperparameters (SAC, TQC: log alpha = log init_alpha);
     - `update(state, batch, key, step, hparams) -> (state, metrics)`: one gradient step (the
       trainers scan over it); `step` (a `Step`) says where it is in the run, for schedules (eq.
       23's K, TD3's delay), `hparams` one agent's traced hyperparameters, a dict of float32 scalars

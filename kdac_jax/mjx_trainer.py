@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from kdac_jax.agent import (CHUNK_LENGTH, CompiledChunk, Trainer, TrainingCarry, add_step, chunk_metrics,
-                            ignore_trace, initial_key, make_agent, with_hyperparams)
+                            ignore_trace, initial_key, make_agent, member_hyperparams, with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_evaluator
@@ -52,9 +52,9 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     agent = make_agent(config, learner, mesh)
     many = config.num_members > 1
 
-    def init(key) -> TrainingCarry:
+    def init(key, hparams) -> TrainingCarry:
         key, learner_key, env_key = jax.random.split(key, 3)
-        return agent.init(key, learner_key, venv.reset(env_key))
+        return agent.init(key, learner_key, venv.reset(env_key), hparams)
 
     def collect(carry: TrainingCarry, action) -> tuple[TrainingCarry, object, object]:
         with jax.named_scope("env_step"):
@@ -114,7 +114,8 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
 
     carry_layout, chunk_layout, init_layout = {}, {}, {}
     if num_devices > 1:  # pin the layout so every chunk sees the same shardings (no recompile)
-        shapes = with_hyperparams(jax.eval_shape(init, initial_key(config)), config)
+        shapes = with_hyperparams(jax.eval_shape(init, initial_key(config), member_hyperparams(config)),
+                                  config)
         shardings = carry_shardings(shapes, mesh)
         carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
@@ -122,9 +123,10 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     compiled_init = jax.jit(init, **init_layout)
 
     def init_carry(key) -> TrainingCarry:
-        # the hparams are attached after the compiled init, not made inside it, so that the init
-        # program holds no run's values (another total_steps, eta or K shares it)
-        carry = with_hyperparams(compiled_init(key), config)
+        # the hparams are arguments of the compiled init (the traced start values, SAC's
+        # init_alpha) and attached after it, not made inside it, so that the init program holds
+        # no run's values (another total_steps, eta or K shares it)
+        carry = with_hyperparams(compiled_init(key, member_hyperparams(config)), config)
         if mesh is None:
             return carry
         return carry.replace(hparams=jax.device_put(carry.hparams, replicated(mesh)))

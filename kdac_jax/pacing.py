@@ -52,11 +52,11 @@ def update_flops(config, obs_size: int, action_size: int) -> float:
 @functools.lru_cache(maxsize=32)
 def _update_flops(config, obs_size: int, action_size: int) -> float:
     learner = algorithms.make_learner(config, obs_size, action_size)
-    state = jax.eval_shape(learner.init, initial_key(config.member_configs()[0]))
+    hparams = member_hyperparams(config.member_configs()[0])
+    state = jax.eval_shape(learner.init, initial_key(config.member_configs()[0]), hparams)
     rows = lambda *shape: jax.ShapeDtypeStruct((config.batch_size, *shape), np.float32)
     batch = Transition(obs=rows(obs_size), action=rows(action_size), reward=rows(),
                        next_obs=rows(obs_size), terminated=rows())
-    hparams = member_hyperparams(config.member_configs()[0])
     update = lambda s, b, k: learner.update(s, b, k, Step.at(), hparams)
     analysis = jax.jit(update).lower(state, batch, jax.random.PRNGKey(0)).cost_analysis()
     return float((analysis[0] if isinstance(analysis, list) else analysis)["flops"])

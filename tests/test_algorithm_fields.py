@@ -40,11 +40,11 @@ def traced_functions(config) -> str:
     with these settings (traced fields enter as hparams, not as constants)."""
     learner = algorithms.make_learner(config, 3, 2)
     key = jax.random.PRNGKey(0)
-    state = learner.init(key)
-    batch = random_transitions(key, config.batch_size, 3, 2)
     step, hparams = Step.at(env_steps=4), member_hyperparams(config)
+    state = learner.init(key, hparams)
+    batch = random_transitions(key, config.batch_size, 3, 2)
     return "\n".join(str(jax.make_jaxpr(f)(*args)) for f, args in (
-        (learner.init, (key,)), (learner.update, (state, batch, key, step, hparams)),
+        (learner.init, (key, hparams)), (learner.update, (state, batch, key, step, hparams)),
         (learner.act, (state, jnp.zeros((4, 3)), key, hparams))))
 
 
@@ -107,8 +107,8 @@ def test_an_env_presets_kdac_values_are_dropped_for_another_algorithm_and_kept_f
 def traced_act(config) -> str:
     learner = algorithms.make_learner(config, 3, 2)
     key = jax.random.PRNGKey(0)
-    return str(jax.make_jaxpr(learner.act)(learner.init(key), jnp.zeros((4, 3)), key,
-                                           member_hyperparams(config)))
+    hparams = member_hyperparams(config)
+    return str(jax.make_jaxpr(learner.act)(learner.init(key, hparams), jnp.zeros((4, 3)), key, hparams))
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)

@@ -127,7 +127,7 @@ def test_tqc_drops_its_share_of_each_critic():
 def first_update(algorithm, **overrides):
     config = baseline_config(algorithm, **overrides)
     learner = algorithms.make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     # targets unlike the online networks, as after some training
     state = state.replace(target_critic_params=jax.tree.map(lambda x: 0.9 * x, state.critic_params))
     if hasattr(state, "target_actor_params"):
@@ -159,7 +159,7 @@ def test_td3_steps_the_actor_and_targets_every_second_step_and_ddpg_every_step()
     for algorithm, moves in (("td3", [False, True, False, True]), ("ddpg", [True] * 4)):
         config = baseline_config(algorithm)
         learner = algorithms.make_learner(config, OBS, ACT)
-        state, update = learner.init(jax.random.PRNGKey(0)), jax.jit(learner.update)
+        state, update = learner.init(jax.random.PRNGKey(0), member_hyperparams(config)), jax.jit(learner.update)
         for step, expected in enumerate(moves):
             new, _ = update(state, make_batch(jax.random.PRNGKey(step)), jax.random.PRNGKey(9),
                             Step.at(env_steps=1000, grad_steps=step), member_hyperparams(config))
@@ -268,7 +268,7 @@ def test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them
     overrides = {"num_critics": 3, "init_alpha": 0.5} if algorithm in ("sac", "tqc") else {}
     config = baseline_config(algorithm, **overrides)
     learner = algorithms.make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     state = state.replace(target_critic_params=jax.tree.map(lambda x: 0.9 * x, state.critic_params))
     if hasattr(state, "target_actor_params"):
         state = state.replace(target_actor_params=jax.tree.map(lambda x: 1.1 * x, state.actor_params))
@@ -297,7 +297,7 @@ def test_the_actor_ascends_the_stepped_online_critics_and_the_targets_track_them
 def test_evaluation_policy_is_deterministic_and_bounded(algorithm):
     config = baseline_config(algorithm)
     learner = algorithms.make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     obs = make_batch(jax.random.PRNGKey(1)).obs
     first, second = learner.policy(state.actor_params, obs), learner.policy(state.actor_params, obs)
     np.testing.assert_array_equal(first, second)
@@ -319,7 +319,7 @@ def test_bfloat16_matmuls_reach_every_product_of_each_update(algorithm):
     for dtype in ("float32", "bfloat16"):
         config = baseline_config(algorithm, matmul_dtype=dtype, mc_samples=4)
         learner = algorithms.make_learner(config, OBS, ACT)
-        state = learner.init(jax.random.PRNGKey(0))
+        state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
         args = (state, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), Step.at(),
                 member_hyperparams(config))
         dots = dot_operand_dtypes(learner.update, *args)
@@ -348,7 +348,7 @@ def test_a_soft_actor_critic_variant_is_its_critics_and_target_only():
     soft = sac.SoftCritic(module=networks.CriticEnsemble(4, 1, (16,)), target=random_pair_target,
                           loss=sac.twin_soft_critic_loss, estimate=lambda q: jnp.mean(q[..., 0], axis=0))
     learner = sac.make_soft_actor_critic(config, OBS, ACT, soft)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     batch = random_transitions(jax.random.PRNGKey(1), B, OBS, ACT)
     new, metrics = learner.update(state, batch, jax.random.PRNGKey(2), Step.at(B, 0), member_hyperparams(config))
     assert jax.tree.leaves(new.critic_params)[0].shape[0] == 4 and np.isfinite(metrics["critic_loss"])

@@ -8,7 +8,7 @@ import sys
 import pytest
 import yaml
 
-from kdac_jax import cli
+from kdac_jax import algorithms, cli
 from kdac_jax.algorithms import ALGORITHMS
 from kdac_jax.config import field_names, owners
 
@@ -82,19 +82,42 @@ def test_in_process_main_matches_cli_contract(tmp_path, capsys):
     assert "num_envs=-4 is invalid" in capsys.readouterr().err
 
 
-def test_compilation_cache_is_written_then_reused(tmp_path):
-    """A second run of the same shapes with another seed loads the cached programs: same files,
-    none added, and it still trains."""
+TRACED_ELSEWHERE = {
+    "kdac": (TINY_FLAGS, ["--eta", "0.5", "--mc_noise_std", "0.2", "--actor_lr", "1e-3",
+                          "--discount", "0.95", "--explore_noise", "0.1"]),
+    "sac": (cli_flags(algorithm="sac", total_steps=600, episode_length=20, actor_hidden=(16,),
+                      critic_hidden=(16,), update_ratio=0.25, eval_every=400, eval_episodes=2,
+                      buffer_size=1000, checkpoint_every=200),
+            ["--init_alpha", "0.5", "--alpha_lr", "1e-3", "--critic_lr", "1e-4",
+             "--target_smoothing", "0.01"]),
+}
+"""A tiny run of an algorithm, and other values of its traced fields (shared ones and its own)."""
+
+
+@pytest.mark.parametrize("algorithm", TRACED_ELSEWHERE)
+def test_compilation_cache_is_written_then_reused_by_a_run_that_differs_in_traced_values(
+        algorithm, tmp_path):
+    """A second run of the same shapes with another seed and other values of the traced fields
+    loads the cached programs (they are arguments of the programs, not constants in them): same
+    files, none added, and it trains with the new values."""
+    tiny_flags, other_values = TRACED_ELSEWHERE[algorithm]
     cache = tmp_path / "xla"
-    flags = [*TINY_FLAGS, "--output_dir", str(tmp_path), "--compilation_cache_dir", str(cache)]
+    flags = [*tiny_flags, "--output_dir", str(tmp_path), "--compilation_cache_dir", str(cache)]
     first = run_cli(*flags, "--run_name", "a")
     assert first.returncode == 0, first.stderr
     entries = sorted(p.name for p in cache.iterdir())
     assert any(name.startswith("jit_train_chunk-") for name in entries)
-    second = run_cli(*flags, "--run_name", "b", "--seed", "1")
+    second = run_cli(*flags, "--run_name", "b", "--seed", "1", *other_values)
     assert second.returncode == 0, second.stderr
     assert sorted(p.name for p in cache.iterdir()) == entries  # every program came from the cache
     assert second.stdout.strip().splitlines()[-1].startswith("done: 600 env steps")
+    saved = yaml.safe_load((tmp_path / "b" / "config.yaml").read_text())
+    for flag, value in zip(other_values[::2], other_values[1::2]):
+        assert saved[flag[2:]] == pytest.approx(float(value)), flag
+    if algorithm == "kdac":  # the control, once: an untraced field (a size) compiles its own programs
+        third = run_cli(*flags, "--run_name", "c", "--critic_hidden", "8")
+        assert third.returncode == 0, third.stderr
+        assert len(list(cache.iterdir())) > len(entries)
 
 
 def test_default_run_names_tell_algorithms_apart(monkeypatch, tmp_path):
@@ -134,7 +157,10 @@ def test_help_with_an_algorithm_lists_its_own_fields_and_what_a_sweep_may_vary(a
     for name in settings.owns:
         assert f"--{name} " in text and field_docs(algorithm)[name] in text
     assert not [name for name in foreign_fields(algorithm) if f"--{name} " in text]
-    assert text.count("a --sweep may vary it") == len(settings.traced)
+    helps = {action.dest: action.help or "" for action in
+             cli_lib.build_parser("point_mass", algorithm)._actions}
+    marked = {name for name, text in helps.items() if "a --sweep may vary it" in text}
+    assert marked == set(algorithms.traced_fields(algorithm))  # the shared ones and its own
 
 
 @pytest.mark.parametrize("args", [["--help", "--algorithm", "nope"], ["--algorithm", "TD3", "--help"],

@@ -153,7 +153,7 @@ def test_update_with_the_kernel_equals_the_xla_update():
     targets = []
     for cfg in (config, fused):
         lrn = kdac.make_kdac(cfg, 27, 8)
-        state = lrn.init(jax.random.PRNGKey(1))
+        state = lrn.init(jax.random.PRNGKey(1), member_hyperparams(cfg))
         targets.append(jax.jit(lrn.bellman_target)(state.target_actor_params,
                                                     state.target_critic_params, batch,
                                                     jax.random.PRNGKey(2), member_hyperparams(cfg)))

@@ -29,7 +29,7 @@ def tree_all(pred, tree):
 def setup():
     config = tiny_config(num_quantiles=8, mc_samples=4)
     learner = make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     # make the target networks differ from the online ones, as they do after training starts
     state = state.replace(
         target_critic_params=jax.tree.map(lambda x: x * 0.9, state.critic_params),
@@ -133,7 +133,7 @@ def test_update_decreases_critic_loss_on_fixed_batch(setup, head):
     config, _, _, batch = setup
     config = dataclasses.replace(config, critic_lr=1e-3, quantile_head=head)
     learner = make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     update = jax.jit(learner.step)
     key = jax.random.PRNGKey(7)
     first = None
@@ -180,7 +180,7 @@ def monotone_setup(setup):
     config, _, state, batch = setup
     config = dataclasses.replace(config, quantile_head="monotone")
     learner = make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     state = state.replace(
         target_critic_params=jax.tree.map(lambda x: x * 0.9, state.critic_params),
         target_actor_params=jax.tree.map(lambda x: x * 1.1, state.actor_params))
@@ -221,5 +221,5 @@ def test_monotone_head_skips_every_sort_and_matches_the_sorting_equations(monoto
     jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.step)(st, batch, key, k, member_hyperparams(config)))
     assert "sort" not in jaxpr(learner, state)
     free = make_learner(dataclasses.replace(config, quantile_head="free"), OBS, ACT)
-    assert "sort" in jaxpr(free, free.init(jax.random.PRNGKey(0)))
+    assert "sort" in jaxpr(free, free.init(jax.random.PRNGKey(0), member_hyperparams(config)))
 

@@ -68,9 +68,9 @@ def _deterministic_objective(config, state, obs, key):
 def test_the_actor_step_goes_down_its_objective_against_the_updated_online_critic(name):
     config = _config(name)
     learner = algorithms.make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     # target critics unlike the online ones: a step through a target critic points elsewhere
-    other = learner.init(jax.random.PRNGKey(1))
+    other = learner.init(jax.random.PRNGKey(1), member_hyperparams(config))
     state = state.replace(target_critic_params=other.critic_params)
     batch = random_transitions(jax.random.PRNGKey(2), BATCH, OBS, ACT)
     key = jax.random.PRNGKey(3)
@@ -102,7 +102,7 @@ def test_each_optimiser_state_is_carried_from_step_to_step(name):
     its moments are not a single step's (a state not carried would count 1 or 0)."""
     config = _config(name)
     learner = algorithms.make_learner(config, OBS, ACT)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     update = jax.jit(learner.update)
     fields = [f for f in vars(state) if f.endswith("_opt_state")]
     moved = {f: 0 for f in fields}
@@ -138,7 +138,7 @@ def test_flat_optimizer_buffers_take_the_same_steps(name):
     states = {}
     for config in (per_array, flat):
         learner = algorithms.make_learner(config, OBS, ACT)
-        state, update = learner.init(jax.random.PRNGKey(0)), jax.jit(learner.update)
+        state, update = learner.init(jax.random.PRNGKey(0), member_hyperparams(config)), jax.jit(learner.update)
         for t in range(4):
             batch = random_transitions(jax.random.PRNGKey(10 + t), BATCH, OBS, ACT)
             state, _ = update(state, batch, jax.random.PRNGKey(100 + t),

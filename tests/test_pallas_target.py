@@ -195,7 +195,7 @@ def test_the_update_takes_no_gradient_through_the_kernel():
     """The critic loss differentiates only the online critic; the target pass is values only."""
     config = tiny_config(target_mlp="pallas_interpret")
     learner = kdac.make_kdac(config, 2, 2)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.init(jax.random.PRNGKey(0), member_hyperparams(config))
     batch = random_transitions(jax.random.PRNGKey(1), config.batch_size, 2, 2)
     grads = jax.jit(jax.grad(lambda p: learner.critic_loss(
         p, state.target_actor_params, state.target_critic_params, batch, jax.random.PRNGKey(2), 1,

@@ -1,6 +1,7 @@
 """Sweeps: agents of one program that differ in an algorithm's traced fields (KDAC's k_start, k_end
-and eta, crossed with seeds; each other algorithm's own), each matching the single run of its
-settings, logged per setting as a multi-seed run, resumed exactly."""
+and eta, crossed with seeds; each algorithm's own and the shared learning rates, discount, target
+smoothing and acting noise), each matching the single run of its settings, logged per setting as a
+multi-seed run, resumed exactly."""
 
 import dataclasses
 import json
@@ -11,14 +12,14 @@ import numpy as np
 import pytest
 
 import kdac_jax
-from kdac_jax import checkpoint, runner
+from kdac_jax import algorithms, checkpoint, runner
+from kdac_jax.algorithms import ALGORITHMS
 from kdac_jax.config import ConfigError, make_config
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.run_dir import RunDirError
 from kdac_jax.trainer import initial_key, make_train
 
 from conftest import TraceCounter, tiny, tiny_config
-from kdac_jax.algorithms import ALGORITHMS
 
 SWEEP = "k_start/k_end=0.25/0.125,0/0 eta=0.5,2"  # N = 8: K 2 -> 1, or 0 throughout
 LABELS = ["k_start=0.25_k_end=0.125_eta=0.5", "k_start=0.25_k_end=0.125_eta=2",
@@ -205,16 +206,31 @@ def test_a_restart_in_place_drops_the_stale_settings_of_another_sweep(tmp_path):
     assert names == ["mine"] and (run_dir / "sweep" / "mine" / "notes.txt").read_text() == "keep"
 
 
-@pytest.mark.parametrize("algorithm", [name for name, s in ALGORITHMS.items() if s.traced])
-def test_each_algorithm_sweeps_its_traced_fields_as_one_program_whose_agents_are_its_single_runs(algorithm):
-    """A sweep over (up to) two of the algorithm's traced fields, default values against other
-    ones, compiles one chunk program; each agent after two chunks is the single run of its setting
-    (float32 rounding of batched products apart, as for KDAC above)."""
-    from test_algorithm_fields import OTHER_VALUE
+SHARED_SWEPT = {"kdac": ("discount",), "ddpg": ("actor_lr", "critic_lr", "explore_noise"),
+                "td3": ("target_smoothing",), "sac": ("actor_lr",), "tqc": ("critic_lr",),
+                "sdpg": ("explore_noise",)}
+"""The shared traced fields each algorithm's sweep below varies beside (up to) two of its own:
+together, every shared traced field."""
 
-    names = list(ALGORITHMS[algorithm].traced[:2])
+
+def test_the_sweeps_below_vary_every_shared_traced_field():
+    assert set(SHARED_SWEPT) == set(ALGORITHMS)
+    assert {n for names in SHARED_SWEPT.values() for n in names} == {*algorithms.SHARED_TRACED,
+                                                                      algorithms.ACTING_NOISE}
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_each_algorithm_sweeps_its_traced_fields_as_one_program_whose_agents_are_its_single_runs(algorithm):
+    """A sweep over (up to) two of the algorithm's own traced fields and shared ones (the learning
+    rates, discount, target smoothing, acting noise), default values against other ones, compiles
+    one chunk program; each agent after two chunks is the single run of its setting (float32
+    rounding of batched products apart, as for KDAC above)."""
+    from test_algorithm_fields import OTHER_VALUE, SHARED_TRACED_VALUE
+
+    names = [*ALGORITHMS[algorithm].traced[-2:], *SHARED_SWEPT[algorithm]]
     base = tiny_config(**tiny({"algorithm": algorithm}))
-    points = [[getattr(base, n) for n in names], [OTHER_VALUE[n] for n in names]]
+    values = {**OTHER_VALUE, **SHARED_TRACED_VALUE}
+    points = [[base.traced_value(n) for n in names], [values[n] for n in names]]
     sweep = f"{'/'.join(names)}=" + ",".join("/".join(f"{v:g}" for v in p) for p in points)
     config = dataclasses.replace(base, sweep=sweep).validate()
     traces = TraceCounter()
@@ -224,7 +240,7 @@ def test_each_algorithm_sweeps_its_traced_fields_as_one_program_whose_agents_are
         carry, metrics = trainer.train_chunk(carry)
     assert traces["train_chunk"] == 1 and config.num_members == 2
     for agent, alone in enumerate(config.member_configs()):
-        assert [getattr(alone, n) for n in names] == pytest.approx(points[agent])
+        assert [alone.traced_value(n) for n in names] == pytest.approx(points[agent])
         assert_agent_is_its_single_run(carry, metrics, agent, alone)
     critic = lambda i: np.concatenate([np.ravel(x[i]) for x in jax.tree.leaves(carry.train_state.critic_params)])
     assert not np.allclose(critic(0), critic(1))  # the same seed, other values: another agent

@@ -210,7 +210,7 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
         q = q_clip(critic_params, obs, action, num_clipped)
         return -jnp.mean(q), {"q_clip": jnp.mean(q), "action_saturation": action_saturation(action)}
 
-    def init(key) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
+    def init(key, hparams) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
         return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),
                                  adam(config, config.critic_lr), obs_size, action_size)
 

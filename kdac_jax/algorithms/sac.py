@@ -108,11 +108,11 @@ def make_soft_actor_critic(config, obs_size: int, action_size: int, soft: SoftCr
 
     sample = lambda actor_params, obs, key: squashed_sample(policy, actor_params, obs, key)
 
-    def init(key) -> SoftState:
+    def init(key, hparams) -> SoftState:
         actor_key, critic_key = jax.random.split(key)
         actor_params = policy.init(actor_key, obs_size)
         critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
-        log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
+        log_alpha = jnp.log(hparams["init_alpha"])  # the agent's start value (traced)
         return SoftState(actor_params=actor_params, critic_params=critic_params,
                          target_critic_params=critic_params, log_alpha=log_alpha,
                          # Adam's states do not depend on the rates: the update steps at the

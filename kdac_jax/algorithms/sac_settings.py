@@ -19,5 +19,5 @@ class SacFields:
 SETTINGS = AlgorithmSettings(
     name="sac", title="SAC (Haarnoja et al. 2018): learned entropy temperature",
     learner="kdac_jax.algorithms.sac:make_learner", policy="kdac_jax.algorithms.sac:make_policy",
-    fields=SacFields, traced=("alpha_lr",), samples_actions=True,  # a stochastic actor with no target copy explores by sampling
+    fields=SacFields, traced=("init_alpha", "alpha_lr"), samples_actions=True,  # a stochastic actor with no target copy explores by sampling
     defaults={"explore_noise": 0.0})

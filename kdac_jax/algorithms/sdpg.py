@@ -62,7 +62,7 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
         noise = jax.random.normal(key, (*action.shape[:-1], n))
         return critic.apply(params, obs[:, None, :], noise_input(action, noise))[..., 0]
 
-    def init(key) -> ActorCriticState:  # the critic's second input block is the action and noise
+    def init(key, hparams) -> ActorCriticState:  # the critic's second input block is the action and noise
         return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),  # rate-free states
                                  adam(config, config.critic_lr), obs_size, action_size + 1)
 

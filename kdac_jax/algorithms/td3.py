@@ -50,7 +50,7 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
     critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm,
                             config.matmul_dtype)
     q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
-    def init(key) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
+    def init(key, hparams) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
         return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),
                                  adam(config, config.critic_lr), obs_size, action_size)
 

@@ -36,6 +36,6 @@ def _keeps_atoms(config):
 SETTINGS = AlgorithmSettings(
     name="tqc", title="TQC (Kuznetsov et al. 2020): truncated mixture of quantile critics",
     learner="kdac_jax.algorithms.tqc:make_learner", policy="kdac_jax.algorithms.tqc:make_policy",
-    fields=TqcFields, traced=("alpha_lr",), size_fields=("num_critics", "num_quantiles"), samples_actions=True,
+    fields=TqcFields, traced=("init_alpha", "alpha_lr"), size_fields=("num_critics", "num_quantiles"), samples_actions=True,
     defaults={"explore_noise": 0.0},
     checks=(_keeps_atoms,))
