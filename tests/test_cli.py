@@ -48,7 +48,7 @@ def test_help_documents_every_flag():
     assert "--kl_regularization BOOL" in proc.stdout and "--critic_hidden [INT,...]" in proc.stdout
     assert "--episode_length INT" in proc.stdout and "--explore_noise FLOAT" in proc.stdout  # int or null
     assert "VALUE" not in proc.stdout and "(default: None)" not in proc.stdout
-    assert "(default 3e-05" not in proc.stdout and "(default 0.0003)" in " ".join(proc.stdout.split())
+    assert "(default 3e-05" not in proc.stdout and "(default 0.0003; a --sweep may vary it)" in text
     assert "(default 1.0; ant preset: 1.0; read by kdac; a --sweep may vary it)" in text  # the default env's
 
 
@@ -139,7 +139,7 @@ def test_default_run_names_tell_algorithms_apart(monkeypatch, tmp_path):
 def test_help_with_an_algorithm_shows_what_its_acting_defaults_mean():
     text = " ".join(run_cli("--algorithm", "td3", "--help").stdout.split())
     assert "(default 'auto', for td3 'online')" in text  # act_with
-    assert "(default null, for td3 0.1)" in text  # explore_noise
+    assert "(default null, for td3 0.1; a --sweep may vary it)" in text  # explore_noise
     assert "(default 'auto', for kdac 'target')" in " ".join(run_cli("--help").stdout.split())
 
 
