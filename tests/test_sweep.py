@@ -244,3 +244,40 @@ def test_each_algorithm_sweeps_its_traced_fields_as_one_program_whose_agents_are
         assert_agent_is_its_single_run(carry, metrics, agent, alone)
     critic = lambda i: np.concatenate([np.ravel(x[i]) for x in jax.tree.leaves(carry.train_state.critic_params)])
     assert not np.allclose(critic(0), critic(1))  # the same seed, other values: another agent
+
+
+def test_a_baselines_sweep_resumes_exactly_evaluates_and_plots(tmp_path):
+    """SAC over its start value init_alpha and the shared actor_lr: each agent starts at its own
+    alpha (logged at the first chunk), a resumed sweep continues from the checkpoint's alpha (the
+    start value is not applied again) to the uninterrupted run's logs, and evaluate and the plots
+    read its settings."""
+    from kdac_jax import evaluate, plots
+
+    def sac_sweep(name):
+        return tiny_config(**tiny(dict(algorithm="sac", sweep="init_alpha/actor_lr=1/3e-4,0.25/1e-3",
+                                       total_steps=1400, output_dir=str(tmp_path), run_name=name,
+                                       checkpoint_every=600)))
+
+    labels = ["init_alpha=1_actor_lr=0.0003", "init_alpha=0.25_actor_lr=0.001"]
+    whole = sac_sweep("whole")
+    runner.train(whole, runner.new_run_dir(whole), progress=False)
+    first = {label: read_metrics(tmp_path / "whole" / "sweep" / label)[0]["training/alpha"] for label in labels}
+    assert first[labels[0]] == pytest.approx(1.0, rel=0.05) and first[labels[1]] == pytest.approx(0.25, rel=0.05)
+    cut = sac_sweep("cut")
+    run_dir = runner.new_run_dir(cut)
+    runner.train(cut, run_dir, progress=False, max_chunks=4)
+    shutil.rmtree(checkpoint.checkpoint_dir(run_dir) / "1000")  # back to 600
+    runner.train(runner.resume_config(run_dir, {}), run_dir, resume=True, progress=False)
+    timing = ("wall_s", "training/sps", "training/updates_per_s", "training/compile_s")
+    strip = lambda records: [{k: v for k, v in r.items() if not k.endswith(timing)} for r in records]
+    for label in labels:
+        assert strip(read_metrics(run_dir / "sweep" / label)) == strip(
+            read_metrics(tmp_path / "whole" / "sweep" / label))
+    scores = tmp_path / "scores.json"
+    assert evaluate.main([str(run_dir / "sweep" / labels[1]), "--json", str(scores)]) == 0
+    logged = read_metrics(run_dir / "sweep" / labels[1])[-1]["eval/episode_return"]
+    agents = json.loads(scores.read_text())["agents"]  # the setting's one seed, at the last step
+    assert [a["agent"] for a in agents] == [f"{labels[1]}, seed 0"]
+    assert agents[0]["eval/episode_return"] == pytest.approx(logged, rel=1e-4)
+    plots.main(["--sweep", str(run_dir), "--out", str(tmp_path / "plots")])
+    assert (tmp_path / "plots" / "learning_curves.png").stat().st_size > 0
