@@ -94,17 +94,18 @@ class ActorCriticState:
     critic_opt_state: optax.OptState
 
 
-def init_actor_critic(key, policy: Policy, critic: nn.Module, actor_opt, critic_opt, obs_size: int,
+def init_actor_critic(config, key, policy: Policy, critic: nn.Module, obs_size: int,
                       action_size: int) -> ActorCriticState:
     """Fresh networks (the actor from the first half of `key`, the critic from the second), the
-    targets equal to them, fresh optimiser states."""
+    targets equal to them, fresh Adam states (which do not depend on the rates: each update steps
+    them at the agent's traced ones, `optimizers`)."""
     actor_key, critic_key = jax.random.split(key)
     actor_params = policy.init(actor_key, obs_size)
     critic_params = critic.init(critic_key, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
     return ActorCriticState(actor_params=actor_params, critic_params=critic_params,
                             target_actor_params=actor_params, target_critic_params=critic_params,
-                            actor_opt_state=actor_opt.init(actor_params),
-                            critic_opt_state=critic_opt.init(critic_params))
+                            actor_opt_state=adam(config, config.actor_lr).init(actor_params),
+                            critic_opt_state=adam(config, config.critic_lr).init(critic_params))
 
 
 def actor_critic_finite_parts(state: ActorCriticState, metrics) -> dict:

@@ -17,7 +17,7 @@ from kdac_jax import losses
 from kdac_jax.algorithms.kdac_settings import unclipped_from
 from kdac_jax.config import setting_label
 from kdac_jax.kernels import cuda_sort, fused_target, pallas_target
-from kdac_jax.learner import (adam, ActorCriticState, Learner, Policy, action_saturation,
+from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
                               actor_critic_finite_parts, deterministic_act, deterministic_policy,
                               gradient_step, init_actor_critic, optimizers, polyak, Step)
 from kdac_jax.networks import QuantileCritic, monotone_quantiles
@@ -210,9 +210,8 @@ def make_kdac(config, obs_size: int, action_size: int) -> KDAC:
         q = q_clip(critic_params, obs, action, num_clipped)
         return -jnp.mean(q), {"q_clip": jnp.mean(q), "action_saturation": action_saturation(action)}
 
-    def init(key, hparams) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
-        return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),
-                                 adam(config, config.critic_lr), obs_size, action_size)
+    def init(key, hparams) -> ActorCriticState:
+        return init_actor_critic(config, key, policy, critic, obs_size, action_size)
 
     def step(state: ActorCriticState, batch: Transition, key, num_clipped, hparams):
         """One gradient step at K = `num_clipped` and one agent's `hparams` (both may be traced:

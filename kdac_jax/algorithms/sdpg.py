@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from kdac_jax import losses
-from kdac_jax.learner import (adam, ActorCriticState, Learner, action_saturation,
+from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, deterministic_act,
                               deterministic_policy, gradient_step, init_actor_critic, optimizers,
                               polyak, Step)
@@ -57,14 +57,14 @@ def make_learner(config, obs_size: int, action_size: int) -> Learner:
     n = config.num_quantiles
     critic = QuantileCritic(1, tuple(config.critic_hidden), config.critic_layer_norm,
                             matmul_dtype=config.matmul_dtype)
+
     def generate(params, obs, action, key):
         """n return samples per state-action, [B, n], from fresh N(0, 1) noise."""
         noise = jax.random.normal(key, (*action.shape[:-1], n))
         return critic.apply(params, obs[:, None, :], noise_input(action, noise))[..., 0]
 
     def init(key, hparams) -> ActorCriticState:  # the critic's second input block is the action and noise
-        return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),  # rate-free states
-                                 adam(config, config.critic_lr), obs_size, action_size + 1)
+        return init_actor_critic(config, key, policy, critic, obs_size, action_size + 1)
 
     def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key, hparams):
         target_key, online_key = jax.random.split(key)

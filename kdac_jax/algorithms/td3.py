@@ -16,7 +16,7 @@ Fields read: those, plus TD3's own (`td3_settings`).
 import jax
 import jax.numpy as jnp
 
-from kdac_jax.learner import (adam, ActorCriticState, Learner, action_saturation,
+from kdac_jax.learner import (ActorCriticState, Learner, action_saturation,
                               actor_critic_finite_parts, adam_step, deterministic_act,
                               deterministic_policy, gradient_step, init_actor_critic, optimizers,
                               polyak, Step)
@@ -50,9 +50,8 @@ def _make(config, obs_size: int, action_size: int, num_critics: int, smoothing: 
     critic = CriticEnsemble(num_critics, 1, tuple(config.critic_hidden), config.critic_layer_norm,
                             config.matmul_dtype)
     q_values = lambda params, obs, action: critic.apply(params, obs, action)[..., 0]  # [C, B]
-    def init(key, hparams) -> ActorCriticState:  # Adam's states do not depend on the (traced) rates
-        return init_actor_critic(key, policy, critic, adam(config, config.actor_lr),
-                                 adam(config, config.critic_lr), obs_size, action_size)
+    def init(key, hparams) -> ActorCriticState:
+        return init_actor_critic(config, key, policy, critic, obs_size, action_size)
 
     def critic_loss(critic_params, state: ActorCriticState, batch: Transition, key, hparams):
         next_action = policy.apply(state.target_actor_params, batch.next_obs)
