@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import itertools
 import json
+import logging
 import os
 import pathlib
 import signal
@@ -97,6 +98,7 @@ def train(config, run_dir, resume: bool = False, progress: bool = True, max_chun
     """
     run_dir = pathlib.Path(run_dir).absolute()  # what summary.json records, from any working dir
     claim(run_dir)
+    _quiet_background_write_failures()
     stop = _StopRequests(exit_at_once)
     try:
         return _train(config, run_dir, resume, progress, max_chunks, on_record, stop)
@@ -388,6 +390,24 @@ def write_failure(err: BaseException) -> str | None:
         if marker in text:
             return reason
     return None
+
+
+class WriteFailureLogFilter(logging.Filter):
+    """Drops a log record that carries a failed write (`write_failure`): Orbax logs, with its
+    traceback, the exception of a checkpoint write that fails in its background thread (a full disk
+    while writing a sharding file), and then raises it again in the run's thread, which reports it
+    in one line naming the last good checkpoint. Every other record passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        raised = record.exc_info[1] if record.exc_info else None
+        return raised is None or write_failure(raised) is None
+
+
+def _quiet_background_write_failures() -> None:
+    """Puts `WriteFailureLogFilter` on absl's logger (Orbax's), once per process."""
+    absl_logger = logging.getLogger("absl")
+    if not any(isinstance(f, WriteFailureLogFilter) for f in absl_logger.filters):
+        absl_logger.addFilter(WriteFailureLogFilter())
 
 
 def _try_summary(sinks, records, env_steps, ended: str) -> None:

@@ -420,3 +420,23 @@ def test_write_failures_are_told_from_other_errors():
     device = jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 4.0GiB")
     assert runner.write_failure(device) is None and cli.is_out_of_memory(device)
     assert runner.write_failure(RuntimeError("my callback broke")) is None
+
+
+def test_orbax_background_log_of_a_failed_write_is_dropped_and_other_errors_pass(tmp_path, caplog):
+    """A checkpoint write that fails in Orbax's background thread is logged there by absl with its
+    traceback, then raised again in the run's thread, which reports it in one line: once a run
+    has started, absl's logger drops that record (and only records carrying a write failure)."""
+    from absl import logging as absl_logging
+
+    config = tiny_config(output_dir=str(tmp_path), run_name="r", total_steps=400)
+    runner.train(config, runner.new_run_dir(config), progress=False)
+    caplog.clear()
+    for raised in (ValueError('RESOURCE_EXHAUSTED: Error writing local file "/d/_sharding": Failed to '
+                              'write 2557 bytes to file 5: No space left on device'),
+                   RuntimeError("my callback broke")):
+        try:
+            raise raised
+        except type(raised):
+            absl_logging.exception("_SignalingThread.run() raised an exception: %s", raised)
+    logged = [r for r in caplog.records if r.name == "absl"]
+    assert [str(r.exc_info[1]) for r in logged] == ["my callback broke"]  # with its traceback
