@@ -92,6 +92,7 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
     env, algorithm = env or defaults.env, algorithm or defaults.algorithm
     preset = _preset(config_lib.preset_path(env))
     traced = config_lib.algorithms.traced_fields(algorithm) if algorithm in config_lib.ALGORITHMS else ()
+    own_defaults = config_lib.algorithms.own_defaults(algorithm)
     groups = {}
     for name in config_lib.field_names():
         title = dict((first, title) for title, first in HELP_GROUPS).get(name)
@@ -103,12 +104,16 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
             group = groups.get(title) or groups.setdefault(title, parser.add_argument_group(title))
         default = getattr(defaults, name)
         note = f"default {_shown(default)}"
-        if name in preset and name != "env":
+        if name in config_lib.algorithms.AUTO_FIELDS and algorithm in config_lib.ALGORITHMS:
+            note += f", for {algorithm} {_shown(config_lib.algorithm_default(algorithm, name))}"
+        elif name in own_defaults:
+            note += f", for {algorithm} {_shown(own_defaults[name])}: its own, over any env preset"
+        if name in own_defaults:
+            pass
+        elif name in preset and name != "env":
             note += f"; {env} preset: {_shown(preset[name])}"
         elif name in in_presets:
             note += "; set by some presets"
-        if name in config_lib.algorithms.AUTO_FIELDS and algorithm in config_lib.ALGORITHMS:
-            note += f", for {algorithm} {_shown(config_lib.algorithm_default(algorithm, name))}"
         if config_lib.owners(name):
             note += f"; read by {config_lib.spoken_list(config_lib.owners(name))}"
         if name in traced:

@@ -489,11 +489,21 @@ class _RunConfigMethods:
 def _compose() -> type:
     """RunConfig: the shared fields, then each registered algorithm's in registry order (a field
     that several algorithms declare comes once, where its first owner puts it)."""
-    classes = algorithms.declared_fields()
+    classes = algorithms.declared_fields({f.name: f for f in dataclasses.fields(SharedFields)})
     leaves = [c for c in classes if not any(other is not c and issubclass(other, c) for other in classes)]
     composed = dataclasses.make_dataclass("RunConfig", [], bases=(_RunConfigMethods, *reversed(leaves), SharedFields),
                                           frozen=True)
     composed.__module__ = __name__
+    fields_init = composed.__init__
+
+    @functools.wraps(fields_init)
+    def __init__(self, **values):
+        """The fields given, then the algorithm's own defaults (`algorithms.own_defaults`), then
+        the fields' defaults."""
+        fields_init(self, **{**algorithms.own_defaults(values.get("algorithm", SharedFields.algorithm)),
+                             **values})
+
+    composed.__init__ = __init__
     composed.__doc__ = """Every knob of a run, whichever algorithm it trains (`algorithm`): the fields every
     algorithm reads (`SharedFields`) and each algorithm's own (declared in its settings module,
     `kdac_jax.algorithms`); a config that sets another algorithm's field is refused. Flat: `--eta`,
@@ -708,8 +718,8 @@ def load_yaml(path, allow_empty: bool = True) -> dict:
 
 
 def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
-    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < file < overrides;
-    the algorithm's own defaults (`ALGORITHMS`) fill what is left at auto.
+    """Builds and validates a config: defaults < env preset (configs/<env>.yaml) < the algorithm's
+    own defaults (`AlgorithmSettings.defaults`) < file < overrides.
 
     The preset is chosen by the env named in the overrides (or in `config_file`); the envs of
     PRESET_ENVS must find theirs, any other env uses the defaults.
@@ -731,8 +741,10 @@ def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
                           "(a broken install?); reinstall kdac-jax")
     from_preset = load_yaml(preset_path(env)) if preset_path(env).is_file() else {}
     algorithm = overrides.get("algorithm", from_file.get("algorithm", RunConfig.algorithm))
-    if algorithm in ALGORITHMS:  # an env preset sets KDAC's fields: another algorithm drops them
-        from_preset = {k: v for k, v in from_preset.items() if k not in foreign_fields(algorithm)}
+    if algorithm in ALGORITHMS:  # an env preset sets KDAC's fields: another algorithm drops them,
+        # and those it gives its own default
+        left_out = {*foreign_fields(algorithm), *algorithms.own_defaults(algorithm)}
+        from_preset = {k: v for k, v in from_preset.items() if k not in left_out}
     refuse_given_foreign(overrides, algorithm)  # a file may list them at their defaults: config.yaml does
     values = {**from_preset, **from_file, **overrides}
     return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()

@@ -120,8 +120,14 @@ class AlgorithmSettings:
     """Its fields that size the update's arrays beside the shared ones (batch, networks), which an
     out-of-memory message names."""
     defaults: Mapping[str, object] = dataclasses.field(default_factory=dict)
-    """Its values for shared fields left at their auto default (None or "auto"): `act_with` (the
-    actor that collects experience) and `explore_noise` (its acting noise std)."""
+    """Its own defaults for fields it reads, shared ones or its own that another algorithm
+    declares too (TQC's `num_critics`): what a config of this algorithm takes where nothing sets
+    the field, and over an env preset's value (a preset holds KDAC's settings for its env); a
+    `--config` file, a flag or a field given in Python sets it still. `act_with` (the actor that
+    collects experience) and `explore_noise` (its acting noise std) are resolved where they are
+    read, so they hold however the config is made; any other field's is filled in when the config
+    is made (`RunConfig(algorithm=...)`, `make_config`, flags; `dataclasses.replace` keeps the
+    fields it does not name)."""
     samples_actions: bool = False
     """Whether its actor is stochastic and explores by sampling its policy: it has no target actor
     to act with and takes no acting noise (both are refused)."""

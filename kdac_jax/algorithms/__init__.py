@@ -8,20 +8,26 @@ import dataclasses
 import importlib
 
 from kdac_jax.algorithms import kdac_settings, sac_settings, sdpg_settings, td3_settings, tqc_settings
-from kdac_jax.settings import AlgorithmSettings
+from kdac_jax.settings import AlgorithmSettings, range_error
 
 ALGORITHMS: dict[str, AlgorithmSettings] = {}
 """Name -> declaration, in registration order (the order of --help and of every table)."""
 DEFAULT_ALGORITHM = kdac_settings.SETTINGS.name
 """The algorithm of a config that names none: the paper's."""
 AUTO_FIELDS = ("act_with", "explore_noise")
-"""The shared fields whose auto default an algorithm may give its own value (`defaults`)."""
+"""The shared fields whose default is auto (None or "auto"), resolved for the config's algorithm
+wherever the config is read (`defaults`); an algorithm's default for any other field is filled in
+when a config is made (`own_defaults`)."""
+UNDEFAULTABLE = ("algorithm", "env")
+"""The fields an algorithm gives no default of its own: they choose the algorithm and the presets."""
 SHARED_TRACED = ("actor_lr", "critic_lr", "discount", "target_smoothing")
 """The shared fields every learner takes traced (`traced_fields`)."""
 ACTING_NOISE = "explore_noise"
 """The shared field a learner with a deterministic actor takes traced: its acting noise."""
 _composed: set[str] = set()
 """The fields the config's RunConfig was composed of, once it is (`declared_fields`)."""
+_shared: dict = {}
+"""The shared fields (name -> dataclasses.Field), once the config is composed (`declared_fields`)."""
 
 
 def register(settings: AlgorithmSettings) -> AlgorithmSettings:
@@ -34,10 +40,6 @@ def register(settings: AlgorithmSettings) -> AlgorithmSettings:
         raise ValueError(f"algorithm name {name!r} is invalid: must be a lower-case identifier")
     if name in ALGORITHMS:
         raise ValueError(f"algorithm {name!r} is registered already")
-    wrong = sorted(set(settings.defaults) - set(AUTO_FIELDS))
-    if wrong:
-        raise ValueError(f"algorithm {name!r} gives defaults for {wrong}: only {', '.join(AUTO_FIELDS)} "
-                         "have an algorithm's default")
     if settings.fields is not None and not (dataclasses.is_dataclass(settings.fields)
                                             and settings.fields.__dataclass_params__.frozen):
         raise ValueError(f"algorithm {name!r}: its fields must be a frozen dataclass")
@@ -53,6 +55,8 @@ def register(settings: AlgorithmSettings) -> AlgorithmSettings:
     unknown = [f for f in (*settings.traced, *settings.size_fields) if f not in settings.owns]
     if unknown:
         raise ValueError(f"algorithm {name!r}: traced and size fields {unknown} are not its own fields")
+    if _composed:
+        _check_defaults(settings)
     ALGORITHMS[name] = settings
     return settings
 
@@ -66,15 +70,43 @@ def _alike(a: dataclasses.Field, b: dataclasses.Field) -> bool:
     return a.type == b.type and a.default == b.default and dict(a.metadata) == dict(b.metadata)
 
 
-def declared_fields() -> list[type]:
-    """The field classes of every registered algorithm, in order (each once); from this call on,
-    the fields are RunConfig's and an algorithm registered later may declare no new one."""
+def _check_defaults(settings: AlgorithmSettings) -> None:
+    """An algorithm's `defaults` name fields it reads (its own or shared ones, not
+    `UNDEFAULTABLE`) with values that pass their fields' checks."""
+    own = {f.name: f for f in dataclasses.fields(settings.fields)} if settings.fields else {}
+    readable = {**{k: v for k, v in _shared.items() if k not in UNDEFAULTABLE}, **own}
+    wrong = sorted(set(settings.defaults) - set(readable))
+    if wrong:
+        raise ValueError(f"algorithm {settings.name!r} gives defaults for {wrong}: an algorithm's "
+                         "defaults are for the fields it reads (its own and the shared ones, but "
+                         f"{' and '.join(UNDEFAULTABLE)})")
+    for field, value in settings.defaults.items():
+        error = range_error(readable[field], value)
+        if error:
+            raise ValueError(f"algorithm {settings.name!r}: its default {field}={value!r} is invalid: {error}")
+
+
+def declared_fields(shared: dict) -> list[type]:
+    """The field classes of every registered algorithm, in order (each once), for the config to
+    compose with its `shared` fields (name -> dataclasses.Field); from this call on, the fields are
+    RunConfig's and an algorithm registered later may declare no new one."""
     classes = []
     for settings in ALGORITHMS.values():
         if settings.fields is not None and settings.fields not in classes:
             classes.append(settings.fields)
     _composed.update(f.name for cls in classes for f in dataclasses.fields(cls))
+    _shared.update(shared)
+    for settings in ALGORITHMS.values():
+        _check_defaults(settings)
     return classes
+
+
+def own_defaults(name) -> dict:
+    """Algorithm `name`'s defaults that a config takes when it is made: those for fields other
+    than the auto ones (which are resolved where they are read); {} for a name that is no
+    algorithm's (the config refuses it)."""
+    settings = ALGORITHMS.get(name)
+    return {k: v for k, v in settings.defaults.items() if k not in AUTO_FIELDS} if settings else {}
 
 
 def owners(field: str) -> list[str]:
