@@ -187,15 +187,15 @@ def main(argv=None) -> int:
 
 def program_sizes(config) -> str:
     """The sizes that make a run's program large: envs, agents, replay, batch, networks and the
-    algorithm's own (`algorithms.Algorithm.size_fields`: KDAC's N and n, TQC's critics and atoms)."""
+    algorithm's own (`algorithms.update_sizes`: KDAC's N and n, TQC's critics and atoms)."""
     from kdac_jax import algorithms
 
     sizes = {"num_envs": config.num_envs, "num_seeds": config.num_seeds}
     if config.is_sweep:
         sizes["sweep agents"] = config.num_members
-    sizes.update(buffer_size=f"{config.buffer_size:,}", batch_size=config.batch_size,
-                 actor_hidden=list(config.actor_hidden), critic_hidden=list(config.critic_hidden))
-    sizes.update({name: getattr(config, name) for name in algorithms.of(config).size_fields})
+    sizes["buffer_size"] = f"{config.buffer_size:,}"
+    sizes.update({name: list(value) if isinstance(value, tuple) else value
+                  for name in algorithms.update_sizes(config.algorithm) for value in [getattr(config, name)]})
     return ", ".join(f"{name}={value}" for name, value in sizes.items())
 
 

@@ -298,7 +298,7 @@ class _RunConfigMethods:
             return f"{name}: {self.algorithm} explores by sampling its actor and takes no acting noise"
         if owners(name) and self.algorithm not in owners(name):
             return f"{name}: algorithm={self.algorithm} does not read it"
-        sizes = ("batch_size", "actor_hidden", "critic_hidden", *(settings.size_fields if settings else ()))
+        sizes = algorithms.update_sizes(self.algorithm) if settings else algorithms.SHARED_SIZES
         what = "it sizes the update's arrays" if name in sizes else "it shapes the compiled program"
         return f"{name}: {what}, and a sweep's agents share one program; vary it across runs instead"
 

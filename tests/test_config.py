@@ -173,6 +173,14 @@ def test_an_algorithms_acting_defaults_and_refusals():
                                           r"critic_lr, discount, target_smoothing, explore_noise "
                                           r"\(eta: algorithm=ddpg does not read it\)"):
         make_config({"algorithm": "ddpg", "sweep": "eta=0.1,1"})
+    from kdac_jax import algorithms
+
+    for name in (*algorithms.SHARED_SIZES, *algorithms.ALGORITHMS["tqc"].size_fields):  # one list of sizes
+        value = "[8],[16]" if name.endswith("hidden") else "2,4"
+        with pytest.raises(ConfigError, match=rf"\({name}: it sizes the update's arrays, and a sweep's"):
+            make_config({"algorithm": "tqc", "sweep": f"{name}={value}"})
+    with pytest.raises(ConfigError, match=r"\(warmup_steps: it shapes the compiled program"):
+        make_config({"algorithm": "tqc", "sweep": "warmup_steps=4,8"})
     with pytest.raises(ConfigError, match=r"policy_delay=0 is invalid: must be a positive integer"):
         make_config({"algorithm": "td3", "policy_delay": 0})
 

@@ -22,6 +22,8 @@ UNDEFAULTABLE = ("algorithm", "env")
 """The fields an algorithm gives no default of its own: they choose the algorithm and the presets."""
 SHARED_TRACED = ("actor_lr", "critic_lr", "discount", "target_smoothing")
 """The shared fields every learner takes traced (`traced_fields`)."""
+SHARED_SIZES = ("batch_size", "actor_hidden", "critic_hidden")
+"""The shared fields that size every learner's update arrays (`update_sizes`)."""
 ACTING_NOISE = "explore_noise"
 """The shared field a learner with a deterministic actor takes traced: its acting noise."""
 _composed: set[str] = set()
@@ -133,6 +135,12 @@ def traced_fields(name: str) -> tuple[str, ...]:
     that `samples_actions` takes none), then its declaration's own `traced`."""
     settings = ALGORITHMS[name]
     return (*SHARED_TRACED, *(() if settings.samples_actions else (ACTING_NOISE,)), *settings.traced)
+
+
+def update_sizes(name: str) -> tuple[str, ...]:
+    """The fields that size algorithm `name`'s update arrays: the batch and the networks, then its
+    declaration's own `size_fields` (what an out-of-memory message names; what a sweep cannot vary)."""
+    return (*SHARED_SIZES, *ALGORITHMS[name].size_fields)
 
 
 def make_learner(config, obs_size: int, action_size: int):
