@@ -13,11 +13,14 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 SUITE_CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
-SUITE_XLA_FLAG = "--xla_backend_optimization_level=1"
-"""LLVM's -O1 for the CPU programs the suite compiles: most of its time is compiling tiny programs,
-which -O1 does in about three quarters of the default's time, and they run about as fast (a
-point_mass learning run: compile 8.5 -> 6.3 s, its 7k steps 1.7 -> 1.8 s; -O0 compiles faster
-still but runs 2-3x slower). The float semantics are the same at every level (no fast-math)."""
+SUITE_XLA_FLAGS = {"xla_backend_optimization_level": "1", "xla_cpu_use_fusion_emitters": "false"}
+"""XLA settings for the CPU programs the suite compiles, most of its time being compiling tiny
+programs: LLVM's -O1, which compiles in about three quarters of the default's time and runs about
+as fast (a point_mass learning run: compile 8.5 -> 6.3 s, its 7k steps 1.7 -> 1.8 s; -O0 compiles
+faster still but runs 2-3x slower), and XLA's older CPU fusion emitters, which compile the tiny
+KDAC's init and training chunk in 5.5-5.9 s against 9.2-10.7 s (3 runs each, one core), its
+chunks running as fast. The float semantics are the same (no fast-math); a flag already in
+XLA_FLAGS is left as it is."""
 
 
 def pytest_configure(config):
@@ -29,8 +32,9 @@ def pytest_configure(config):
     kept, however fast it compiled (JAX's default skips those under 1 s: most of these)."""
     if os.environ.get("PYTEST_XDIST_WORKER") or SUITE_CACHE_VAR in os.environ:
         return
-    if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_XLA_FLAG}".strip()
+    given = os.environ.get("XLA_FLAGS", "")
+    added = [f"--{name}={value}" for name, value in SUITE_XLA_FLAGS.items() if name not in given]
+    os.environ["XLA_FLAGS"] = " ".join([given, *added]).strip()
     os.environ[SUITE_CACHE_VAR] = tempfile.mkdtemp(prefix="kdac-test-jax-cache-")
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     config._kdac_suite_cache = os.environ[SUITE_CACHE_VAR]

@@ -21,7 +21,7 @@ from kdac_jax import cli
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 BASE = cli_flags(total_steps=600, episode_length=20, actor_hidden=(16,), critic_hidden=(16,),
                  num_quantiles=4, mc_samples=2, update_ratio=0.25, eval_episodes=2,
-                 buffer_size=1000, checkpoint_every=200)
+                 buffer_size=2000, checkpoint_every=200)  # test_run_lifecycle's sizes: shared programs
 
 
 def run(args):

@@ -63,8 +63,7 @@ def test_nan_stops_run_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, par
 
 def test_cli_exits_nonzero_on_nan(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(400, "critic"))
-    args = [*cli_flags(total_steps=1000, num_quantiles=4, mc_samples=2, update_ratio=0.25,
-                       buffer_size=1000), "--output_dir", str(tmp_path)]
+    args = [*cli_flags(total_steps=1000), "--output_dir", str(tmp_path)]
     assert cli.main(args) == cli.EXIT_DIVERGED
     err = capsys.readouterr().err
     # the parts named in alphabetical order (the NaN critic makes the actor's loss NaN too)
@@ -75,8 +74,7 @@ def test_cli_exits_nonzero_on_nan(tmp_path, monkeypatch, capsys):
 def test_diverging_resume_leaves_the_saved_config_as_it_was(tmp_path, monkeypatch, capsys):
     """A resume whose override diverges in its first chunk keeps config.yaml naming what the kept
     checkpoint was trained with, not the override."""
-    args = [*cli_flags(total_steps=1000, num_quantiles=4, mc_samples=2, update_ratio=0.25,
-                       buffer_size=1000), "--output_dir", str(tmp_path), "--run_name", "r"]
+    args = [*cli_flags(total_steps=1000), "--output_dir", str(tmp_path), "--run_name", "r"]
     assert cli.main(args) == 0
     saved = (tmp_path / "r" / "config.yaml").read_bytes()
     monkeypatch.setattr(runner, "make_train", nan_injecting_make_train(0, "actor"))
@@ -91,8 +89,7 @@ def test_sigterm_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
     """SIGTERM (what batch schedulers send) is handled as the first Ctrl-C is: the run stops after
     the current chunk with a checkpoint (SIGINT: tests/test_run_lifecycle.py)."""
     args = [sys.executable, str(ROOT / "train.py"), *cli_flags(
-        total_steps=200000, num_quantiles=4, mc_samples=2, update_ratio=0.25, buffer_size=1000,
-        checkpoint_every=100000), "--output_dir", str(tmp_path), "--run_name", "c"]
+        total_steps=200000, checkpoint_every=100000), "--output_dir", str(tmp_path), "--run_name", "c"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = tmp_path / "c" / "metrics.jsonl"
     deadline = time.time() + 120
@@ -108,8 +105,8 @@ def test_sigterm_saves_checkpoint_of_the_last_logged_chunk(tmp_path):
 
 
 KILL_FLAGS = cli_flags(total_steps=6000, episode_length=20, actor_hidden=(16,), critic_hidden=(16,),
-                       num_quantiles=4, mc_samples=2, update_ratio=0.5, eval_episodes=2,
-                       buffer_size=2000, checkpoint_every=200)
+                       num_quantiles=4, mc_samples=2, update_ratio=0.25, eval_episodes=2,
+                       buffer_size=2000, checkpoint_every=200)  # test_run_lifecycle's sizes: shared programs
 
 
 KILLS = 4

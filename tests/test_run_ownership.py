@@ -18,8 +18,7 @@ from kdac_jax.run_dir import RunDirError
 
 from conftest import tiny
 
-SMALL = tiny(dict(total_steps=3000, checkpoint_every=1000, keep_checkpoints=3, eval_every=1000,
-                  buffer_size=2000))
+SMALL = tiny(dict(total_steps=3000, checkpoint_every=1000, keep_checkpoints=3, eval_every=1000))
 
 
 def hashes(folder: pathlib.Path) -> dict:
