@@ -19,8 +19,10 @@ programs: LLVM's -O1, which compiles in about three quarters of the default's ti
 as fast (a point_mass learning run: compile 8.5 -> 6.3 s, its 7k steps 1.7 -> 1.8 s; -O0 compiles
 faster still but runs 2-3x slower), and XLA's older CPU fusion emitters, which compile the tiny
 KDAC's init and training chunk in 5.5-5.9 s against 9.2-10.7 s (3 runs each, one core), its
-chunks running as fast. The float semantics are the same (no fast-math); a flag already in
-XLA_FLAGS is left as it is."""
+chunks running as fast. Neither is a fast-math option; after 600 updates the tiny KDAC's critic is
+bit for bit the same with and without the emitters' option, SAC's within 4e-5 relative (an
+elementwise function rounded otherwise), and the tests compare runs made under the same options.
+A flag already in XLA_FLAGS is left as it is."""
 
 
 def pytest_configure(config):
