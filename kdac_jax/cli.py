@@ -106,10 +106,8 @@ def build_parser(env: str | None = None, algorithm: str | None = None) -> argpar
         note = f"default {_shown(default)}"
         if name in config_lib.algorithms.AUTO_FIELDS and algorithm in config_lib.ALGORITHMS:
             note += f", for {algorithm} {_shown(config_lib.algorithm_default(algorithm, name))}"
-        elif name in own_defaults:
+        if name in own_defaults:  # the auto fields are never among them
             note += f", for {algorithm} {_shown(own_defaults[name])}: its own, over any env preset"
-        if name in own_defaults:
-            pass
         elif name in preset and name != "env":
             note += f"; {env} preset: {_shown(preset[name])}"
         elif name in in_presets:
@@ -194,8 +192,9 @@ def program_sizes(config) -> str:
     if config.is_sweep:
         sizes["sweep agents"] = config.num_members
     sizes["buffer_size"] = f"{config.buffer_size:,}"
-    sizes.update({name: list(value) if isinstance(value, tuple) else value
-                  for name in algorithms.update_sizes(config.algorithm) for value in [getattr(config, name)]})
+    for name in algorithms.update_sizes(config.algorithm):
+        value = getattr(config, name)
+        sizes[name] = list(value) if isinstance(value, tuple) else value
     return ", ".join(f"{name}={value}" for name, value in sizes.items())
 
 
