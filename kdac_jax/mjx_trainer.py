@@ -6,6 +6,7 @@ as many times as the chunk's length argument says (one program for every length)
 """
 
 import dataclasses
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -13,12 +14,28 @@ import jax.numpy as jnp
 from kdac_jax.agent import (CHUNK_LENGTH, CompiledChunk, Trainer, TrainingCarry, add_step, chunk_metrics,
                             ignore_trace, initial_key, make_agent, member_hyperparams, with_hyperparams)
 from kdac_jax.algorithms import make_learner
-from kdac_jax.envs import make_vector_env
+from kdac_jax.envs import VectorEnv, make_vector_env
 from kdac_jax.evaluation import make_evaluator
+from kdac_jax.learner import Learner
 from kdac_jax.sharding import carry_shardings, make_mesh, replicated, resolve_num_devices
 
 
-def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
+@dataclasses.dataclass(frozen=True)
+class MjxPrograms:
+    """The jitted functions of one program shape (`make_mjx_programs`), which no value of a run
+    enters as a constant: `init(key, hparams)`, `warmup(carry)`, `chunk(carry, length)`,
+    `evaluate(carry, key)`; `make_mjx_train` binds them to a run's values."""
+
+    init: Callable
+    warmup: Callable
+    chunk: Callable
+    evaluate: Callable
+    learner: Learner
+    venv: VectorEnv
+    mesh: object
+
+
+def make_mjx_train(config, on_trace=ignore_trace, programs: MjxPrograms | None = None) -> Trainer:
     """Builds the jitted functions of a run on a JAX env (MJX/brax or a local one).
 
     - `init(key) -> carry`: fresh networks, empty buffer, reset envs;
@@ -42,7 +59,34 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
     learning rates, discount, target smoothing, acting noise, the algorithm's own, eq. 23's T),
     which the carry holds along that axis. With several
     devices the carry is sharded across them (`kdac_jax.sharding`); the functions are the same.
+    `programs` (`make_mjx_programs`) may come from another config of the same program shape
+    (`kdac_jax.trainer.program_config`): the Trainer binds them to this config's values.
     """
+    programs = programs or make_mjx_programs(config, on_trace)
+    mesh = programs.mesh
+
+    def init_carry(key) -> TrainingCarry:
+        # the hparams are arguments of the compiled init (the traced start values, SAC's
+        # init_alpha) and attached after it, not made inside it, so that the init program holds
+        # no run's values (another total_steps, eta or K shares it)
+        carry = with_hyperparams(programs.init(key, member_hyperparams(config)), config)
+        if mesh is None:
+            return carry
+        return carry.replace(hparams=jax.device_put(carry.hparams, replicated(mesh)))
+
+    def run_chunk(carry: TrainingCarry, num_env_steps=config.chunk_env_steps):
+        return programs.chunk(carry, jnp.asarray(num_env_steps, jnp.int32))
+
+    return Trainer(init=init_carry, warmup=programs.warmup, train_chunk=run_chunk,
+                   compile_chunk=lambda carry: CompiledChunk(
+                       programs.chunk.lower(carry, CHUNK_LENGTH).compile(), config.chunk_env_steps),
+                   evaluate=programs.evaluate,
+                   compile_evaluate=lambda carry, key: programs.evaluate.lower(carry, key).compile(),
+                   learner=programs.learner, venv=programs.venv)
+
+
+def make_mjx_programs(config, on_trace=ignore_trace) -> MjxPrograms:
+    """The jitted functions of `config`'s program shape (see `make_mjx_train`)."""
     num_devices = resolve_num_devices(config)
     mesh = make_mesh(num_devices) if num_devices > 1 else None
     venv = make_vector_env(config)
@@ -120,29 +164,7 @@ def make_mjx_train(config, on_trace=ignore_trace) -> Trainer:
         carry_layout = {"out_shardings": shardings}
         chunk_layout = {"out_shardings": (shardings, replicated(mesh))}
         init_layout = {"out_shardings": shardings.replace(hparams=None)}
-    compiled_init = jax.jit(init, **init_layout)
-
-    def init_carry(key) -> TrainingCarry:
-        # the hparams are arguments of the compiled init (the traced start values, SAC's
-        # init_alpha) and attached after it, not made inside it, so that the init program holds
-        # no run's values (another total_steps, eta or K shares it)
-        carry = with_hyperparams(compiled_init(key, member_hyperparams(config)), config)
-        if mesh is None:
-            return carry
-        return carry.replace(hparams=jax.device_put(carry.hparams, replicated(mesh)))
-    chunk = jax.jit(train_chunk, donate_argnums=0, **chunk_layout)
-
-    def run_chunk(carry: TrainingCarry, num_env_steps=config.chunk_env_steps):
-        return chunk(carry, jnp.asarray(num_env_steps, jnp.int32))
-
-    evaluate = jax.jit(evaluate)
-    return Trainer(init=init_carry,
-                   warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
-                   train_chunk=run_chunk,
-                   compile_chunk=lambda carry: CompiledChunk(
-                       chunk.lower(carry, CHUNK_LENGTH).compile(), config.chunk_env_steps),
-                   evaluate=evaluate,
-                   compile_evaluate=lambda carry, key: evaluate.lower(carry, key).compile(),
-                   learner=learner, venv=venv)
-
-
+    return MjxPrograms(init=jax.jit(init, **init_layout),
+                       warmup=jax.jit(warmup, donate_argnums=0, **carry_layout),
+                       chunk=jax.jit(train_chunk, donate_argnums=0, **chunk_layout),
+                       evaluate=jax.jit(evaluate), learner=learner, venv=venv, mesh=mesh)

@@ -61,11 +61,12 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(autouse=True)
 def _trainers_of_this_test_only():
-    """`make_train` shares one Trainer between runs of a process whose configs differ only in their
-    folder; a test's monkeypatched devices or envs must not reach the next test through it."""
+    """`make_train` shares the jitted functions of runs of one program shape within a process
+    (`trainer.program_config`); a test's monkeypatched devices or envs must not reach the next
+    test through them."""
     yield
     if "kdac_jax.trainer" in sys.modules:
-        sys.modules["kdac_jax.trainer"]._shared_mjx_train.cache_clear()
+        sys.modules["kdac_jax.trainer"]._shared_programs.cache_clear()
 
 
 def pytest_unconfigure(config):

@@ -11,6 +11,7 @@ from kdac_jax.config import ALGORITHMS, foreign_fields, make_config
 from kdac_jax.metrics_log import read_metrics
 from kdac_jax.trainer import initial_key, make_train
 
+from conftest import tiny
 from test_trainer import random_policy_return
 
 BASELINES = tuple(name for name in ALGORITHMS if name != "kdac")  # every registered baseline
@@ -31,23 +32,24 @@ def learning_config(algorithm, **overrides):
 
 @pytest.mark.parametrize("algorithm", BASELINES)
 def test_learns_point_mass_with_two_seeds_and_resumes_exactly(algorithm, tmp_path):
+    """At the suite's tiny sizes with two seeds: the programs of its sweep test of the algorithm
+    (tests/test_sweep.py), two agents at the same sizes, so that they are compiled once."""
     def run(name, total_steps, stop_after=None):
-        config = learning_config(algorithm, env="point_mass", total_steps=total_steps,
-                                 buffer_size=steps, num_seeds=2, eval_every=2000,
-                                 checkpoint_every=2000, keep_checkpoints=10,
-                                 output_dir=str(tmp_path), run_name=name)
+        config = make_config(tiny({"algorithm": algorithm, "total_steps": total_steps,
+                                   "num_seeds": 2, "eval_every": 2000, "checkpoint_every": 2000,
+                                   "keep_checkpoints": 10, "output_dir": str(tmp_path),
+                                   "run_name": name}))
         run_dir = runner.new_run_dir(config)
         runner.train(config, run_dir, progress=False, max_chunks=stop_after)
         if stop_after:
             runner.train(config, run_dir, resume=True, progress=False)
         return config, run_dir
 
-    steps = 7000  # SDPG too: its two seeds scored 45.8 and 45.9 at 5k steps
-    config, full = run("full", steps)
+    # both seeds of every baseline score 43-47 of at most 50 at 10k steps (27-29 at 7k for TQC)
+    config, full = run("full", 10_000)
     records = read_metrics(full)
     random_return = random_policy_return(config)
-    # both seeds learn (KDAC's test asks the same margin at 8k steps; trained policies score
-    # about 45 of at most 50)
+    # both seeds learn (KDAC's test asks the same margin at 8k steps)
     for seed in (0, 1):
         assert records[-1][f"eval/episode_return/seed_{seed}"] > random_return + 20.0, records[-1]
     assert "eval/q_bias" in records[-1]  # null here: no point_mass episode ends early

@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from kdac_jax.envs import make_vector_env
 from kdac_jax.evaluation import make_action_baseline
@@ -62,13 +63,42 @@ def test_learns_to_balance_cartpole_where_falling_ends_the_episode():
     assert float(metrics["training/action_saturation"]) < 1.0
 
 
-def test_runs_that_differ_only_in_their_folder_share_one_trainer(tmp_path):
-    """A resume or an evaluation of a run in the same process traces its functions once."""
-    config = tiny_config()
-    shared = make_train(config)
-    assert make_train(dataclasses.replace(config, output_dir=str(tmp_path), run_name="other")) is shared
-    assert make_train(dataclasses.replace(config, seed=1)) is not shared  # another run's values
-    assert make_train(config, TraceCounter()) is not shared  # a caller's own on_trace: its own
+@pytest.mark.parametrize("algorithm", ["kdac", "sac"])
+def test_runs_of_one_program_shape_share_its_functions_and_train_as_their_own(algorithm, tmp_path):
+    """Configs that differ only in the run's values (folder, seed, length, cadence, every traced
+    field: SAC's start value init_alpha among them) share the jitted functions, traced once; each
+    trains exactly as with functions of its own. A size is another program shape."""
+    from kdac_jax.mjx_trainer import make_mjx_train
+    from kdac_jax.trainer import RUN_FIELDS, initial_key, eval_key
+
+    from test_algorithm_fields import OTHER_VALUE, SHARED_TRACED_VALUE
+
+    base = tiny_config(algorithm=algorithm)
+    values = {**OTHER_VALUE, **SHARED_TRACED_VALUE}
+    other = dataclasses.replace(
+        base, output_dir=str(tmp_path), run_name="other", seed=3, total_steps=3000, log_every=120,
+        eval_every=600, checkpoint_every=240, keep_checkpoints=2, checkpoint_buffer=False,
+        compilation_cache_dir=str(tmp_path / "xla"), wandb_project="p",
+        **{name: values[name] for name in base.sweepable})  # not validated: no wandb here
+    assert {f for f in RUN_FIELDS if getattr(other, f) == getattr(base, f)} == set()
+    assert all(other.traced_value(n) != base.traced_value(n) for n in base.sweepable)
+    shared, alone = make_train(base), make_train(other)
+    assert alone.warmup is shared.warmup and alone.evaluate is shared.evaluate
+    assert make_train(base, TraceCounter()).warmup is not shared.warmup  # a caller's on_trace: its own
+    assert make_train(dataclasses.replace(base, buffer_size=3000)).warmup is not shared.warmup
+
+    def trained(trainer):
+        carry = trainer.warmup(trainer.init(initial_key(other)))
+        carry, _ = trainer.train_chunk(carry)  # other's chunk length: 30 vectorised steps
+        carry, metrics = trainer.train_chunk(carry, 7)
+        return carry, metrics, trainer.evaluate(carry, eval_key(other, int(carry.env_steps)))
+
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b, equal_nan=True)), trained(alone),
+                        trained(make_mjx_train(other)))
+    assert all(jax.tree.leaves(same))
+    carry, _, _ = trained(alone)
+    assert int(carry.env_steps) == 200 + 4 * (30 + 7)
+    assert float(carry.hparams["total_steps"]) == 3000
 
 
 def test_chunk_metrics_and_k_schedule():
