@@ -191,14 +191,23 @@ class VectorEnv:
 
     @property
     def obs_size(self) -> int:
-        return observation_size(self.env)
+        return jax.eval_shape(self._reset_all, jax.random.PRNGKey(0)).obs.shape[-1]
 
     @property
     def action_size(self) -> int:
         return self.env.action_size
 
-    def _reset_all(self, key):
-        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+    # The env's reset and step as jitted functions of this VectorEnv, made once: the programs
+    # that call them (init, warmup, chunk, evaluation; the reset also inside the step and in
+    # `obs_size`) reuse one trace of each (an MJX env's step takes seconds to trace), and XLA
+    # inlines them into each program as before.
+    @functools.cached_property
+    def _reset_all(self):
+        return jax.jit(lambda key: jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs)))
+
+    @functools.cached_property
+    def _step_all(self):
+        return jax.jit(jax.vmap(self.env.step))
 
     def reset(self, key) -> EnvState:
         key, reset_key = jax.random.split(key)
@@ -213,7 +222,7 @@ class VectorEnv:
         environment's own termination, never by the time limit (truncation bootstraps).
         """
         current = state.brax_state
-        nxt = jax.vmap(self.env.step)(current, action)
+        nxt = self._step_all(current, action)
         # some envs compute fields from Python floats (walker2d's done): strong types, as reset
         # gives them, so that a carry keeps one type from its first step on (no second trace)
         nxt = jax.tree.map(lambda x: x.astype(x.dtype), nxt)
