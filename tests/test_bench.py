@@ -138,12 +138,15 @@ def test_diagnosis_tools_export_a_run_and_probe_its_policy(tmp_path):
 
 
 def test_diagnose_cartpole_script_reports_every_seed():
+    small = ["actor_hidden=[16]", "critic_hidden=[16]", "num_quantiles=4", "mc_samples=2",
+             "batch_size=16", "warmup_steps=200"]  # the report, not learning: tiny sizes
     proc = subprocess.run([sys.executable, str(BENCH / "diagnose_cartpole.py"), "--seeds", "2",
-                           "--set", "total_steps=3000", "actor_lr=1e-4"], capture_output=True,
-                          text=True, timeout=300)
+                           "--set", "total_steps=2200", "actor_lr=1e-4", *small],
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["env_steps"] == 3000 and result["set"] == {"total_steps": 3000, "actor_lr": 1e-4}
+    assert result["env_steps"] == 2200 and result["set"]["total_steps"] == 2200
+    assert result["set"]["actor_lr"] == 1e-4 and result["set"]["critic_hidden"] == [16]
     assert len(result["returns"]) == 2 and all(1 <= r <= 200 for r in result["returns"])
     assert len(result["action_saturation"]) == 2
 
