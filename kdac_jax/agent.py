@@ -202,8 +202,18 @@ def chunk_metrics(learner: Learner, carry: TrainingCarry, totals: dict, length) 
 
 
 def abstract_like(tree):
-    """Shapes, dtypes and shardings of `tree`'s arrays, for the `compile_*` functions of a Trainer."""
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
+    """Shapes, dtypes and shardings of `tree`'s arrays, for the `compile_*` functions of a Trainer.
+
+    An array on one device gets no sharding: lowered with one, a program is annotated with it and
+    so is another program, to XLA and to JAX's persistent compilation cache, than the one that
+    calling the jitted function with the array lowers, although both run the same (a program
+    compiled ahead of time by a run and the same one called by `python -m kdac_jax.evaluate`, a
+    notebook or a test would be compiled twice)."""
+    def abstract(x):
+        sharded = not isinstance(x.sharding, jax.sharding.SingleDeviceSharding)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding if sharded else None)
+
+    return jax.tree.map(abstract, tree)
 
 
 def initial_key(config) -> jax.Array:

@@ -101,6 +101,27 @@ def test_runs_of_one_program_shape_share_its_functions_and_train_as_their_own(al
     assert float(carry.hparams["total_steps"]) == 3000
 
 
+def test_a_program_compiled_ahead_of_time_is_the_program_that_a_call_compiles():
+    """A run compiles its chunk and evaluation ahead of time from abstract arguments
+    (`abstract_like`); calling them with the arrays (`python -m kdac_jax.evaluate`, a notebook, a
+    test) must lower the same program, or XLA and the persistent compilation cache see two and
+    compile both. An array sharded over a mesh keeps its sharding."""
+    from kdac_jax.agent import CHUNK_LENGTH
+    from kdac_jax.mjx_trainer import make_mjx_programs
+    from kdac_jax.trainer import abstract_like, eval_key, initial_key
+
+    config = tiny_config()
+    programs = make_mjx_programs(config)
+    carry, key = make_train(config).init(initial_key(config)), eval_key(config, 0)
+    ahead, called = abstract_like(carry), carry
+    assert (programs.chunk.lower(ahead, CHUNK_LENGTH).as_text()
+            == programs.chunk.lower(called, jnp.asarray(50, jnp.int32)).as_text())
+    assert programs.evaluate.lower(ahead, key).as_text() == programs.evaluate.lower(called, key).as_text()
+    mesh = jax.sharding.Mesh(jax.devices()[:1], ("agents",))
+    placed = jax.device_put(carry.env_steps, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    assert abstract_like(placed).sharding == placed.sharding
+
+
 def test_chunk_metrics_and_k_schedule():
     config = tiny_config(total_steps=4000, warmup_steps=200, k_start=0.5, k_end=0.125, k_decay=0.5)
     traces = TraceCounter()
