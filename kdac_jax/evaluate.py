@@ -164,7 +164,6 @@ def rollout_frames(run_dir, steps: int = 200, step: int | None = None, seed_inde
     """RGB frames [H, W, 3] of one deterministic episode (at most `steps` steps): MuJoCo rendering
     for brax envs (needs MUJOCO_GL=egl or osmesa headless), gymnasium's for `gym:` envs,
     matplotlib for point_mass and cartpole. Raises RuntimeError where rendering is not available."""
-    import jax
     import numpy as np
 
     from kdac_jax.api import load_policy
@@ -187,13 +186,7 @@ def rollout_frames(run_dir, steps: int = 200, step: int | None = None, seed_inde
         env.close()
         return frames
     env = make_env(config.env, config.backend)
-    env_step, state = jax.jit(env.step), jax.jit(env.reset)(jax.random.PRNGKey(seed))
-    states = [state]
-    for _ in range(steps):
-        state = env_step(state, policy(state.obs[None])[0])
-        states.append(state)
-        if float(state.done) > 0.5:
-            break
+    states = episode_states(env, policy, steps, seed)
     if config.env in ("point_mass", "cartpole"):
         return [_draw_local(config.env, np.asarray(s.obs)) for s in states]
     try:
@@ -202,6 +195,28 @@ def rollout_frames(run_dir, steps: int = 200, step: int | None = None, seed_inde
         raise RuntimeError(f"MuJoCo rendering is not available here ({type(err).__name__}: {err}); "
                            "set MUJOCO_GL=egl on a machine with a GPU driver, or MUJOCO_GL=osmesa "
                            "with OSMesa installed") from None
+
+
+def episode_states(env, policy, steps: int, seed: int) -> list:
+    """The states of one episode of a JAX env (the reset's, then one per step up to and including
+    the first that is done, at most `steps` steps), as host arrays, from one compiled program: the
+    reset and `steps` steps of `policy` scanned. (Stepping from Python compiles the step twice, the
+    reset's state and the stepped one differing in weak types; an MJX step takes seconds to compile.)"""
+    import jax
+    import numpy as np
+
+    def episode(key):
+        def step(state, _):
+            state = env.step(state, policy(state.obs[None])[0])
+            return state, state
+
+        first = env.reset(key)
+        return first, jax.lax.scan(step, first, None, length=steps)[1]
+
+    first, stepped = jax.device_get(jax.jit(episode)(jax.random.PRNGKey(seed)))
+    done = np.asarray(stepped.done) > 0.5
+    length = int(done.argmax()) + 1 if done.any() else steps
+    return [first] + [jax.tree.map(lambda x, i=i: x[i], stepped) for i in range(length)]
 
 
 def _draw_local(env: str, obs):

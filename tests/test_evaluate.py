@@ -48,6 +48,31 @@ def test_evaluate_repeats_the_logged_final_evaluation_and_films_it(two_seed_run,
     assert np.isfinite(other["agents"][0]["eval/episode_return"])
 
 
+def test_a_filmed_episode_is_the_stepped_episode_up_to_its_first_done():
+    """`episode_states` (one scanned program) gives the states that stepping from Python gives,
+    and ends at the first done, or after `steps` steps."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdac_jax.envs import make_env
+
+    env = make_env("cartpole")
+    push = lambda obs: jnp.full(obs.shape[:-1] + (1,), 0.7)  # pushes one way: the pole falls
+    state, step = jax.jit(env.reset)(jax.random.PRNGKey(3)), jax.jit(env.step)
+    stepped = [state]
+    while float(state.done) == 0.0:
+        state = step(state, push(state.obs[None])[0])
+        stepped.append(state)
+    states = evaluate.episode_states(env, push, steps=200, seed=3)
+    assert 5 < len(states) == len(stepped) < 100
+    assert [float(s.done) for s in states] == [0.0] * (len(states) - 1) + [1.0]
+    np.testing.assert_allclose(np.stack([s.obs for s in states]),
+                               np.stack([s.obs for s in stepped]), rtol=1e-6, atol=1e-7)
+    cut = evaluate.episode_states(env, push, steps=4, seed=3)
+    assert len(cut) == 5 and all(float(s.done) == 0.0 for s in cut)
+    np.testing.assert_array_equal(cut[-1].obs, states[4].obs)
+
+
 @pytest.mark.parametrize("args, message", [
     (["{run}", "--episodes", "0"], "--episodes 0 is invalid: must be >= 1"),
     (["{run}", "--video", "out.avi"], "--video: video path 'out.avi' must end in .gif or .mp4"),
