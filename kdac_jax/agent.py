@@ -51,6 +51,14 @@ def with_hyperparams(carry: TrainingCarry, config) -> TrainingCarry:
     return carry.replace(hparams={k: jnp.asarray(v) for k, v in member_hyperparams(config).items()})
 
 
+def learner_part(carry: TrainingCarry) -> TrainingCarry:
+    """What an evaluation reads of a carry (the learner's state, the step count, the hparams),
+    without the buffer, the envs and the key: the argument of the compiled evaluation, so that a
+    run's (which has them) and `kdac_jax.evaluate`'s of a checkpoint (which restores no buffer or
+    envs) are one program, compiled once where the compilation cache is on."""
+    return carry.replace(buffer=None, env_state=None, key=None)
+
+
 CHUNK_LENGTH = jax.ShapeDtypeStruct((), jnp.int32)
 """The abstract length argument of a training chunk (`Trainer.compile_chunk`)."""
 

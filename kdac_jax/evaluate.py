@@ -77,7 +77,7 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     import numpy as np
 
     from kdac_jax import checkpoint, config as config_lib
-    from kdac_jax.agent import TrainingCarry, eval_key, initial_key, with_hyperparams
+    from kdac_jax.agent import abstract_like, eval_key
     from kdac_jax.trainer import make_train
 
     episodes = config_lib.int_argument("episodes", episodes, "a positive int", optional=True)
@@ -90,19 +90,15 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     step = checkpoint.require_step(source, step)
     config = dataclasses.replace(saved, eval_episodes=episodes or saved.eval_episodes).validate()
     trainer = make_train(config)
-    shapes = jax.eval_shape(trainer.init, initial_key(config))
-    # the learner's state (networks and optimisers) and the step count; not the buffer or the envs
-    part = checkpoint.restore_part(source, step, {"train_state": shapes.train_state,
-                                                  "env_steps": shapes.env_steps})
-    carry = with_hyperparams(TrainingCarry(train_state=part["train_state"], buffer=None,
-                                           env_state=None, key=None,
-                                           env_steps=jnp.asarray(part["env_steps"])), config)
+    carry = checkpoint_learner_part(source, step, config, trainer)
     if seed is None:
         key = eval_key(config, step)
     else:
         keys = [jax.random.fold_in(jax.random.PRNGKey(seed), m) for m in range(config.num_members)]
         key = keys[0] if len(keys) == 1 else jnp.stack(keys)
-    metrics = jax.device_get(trainer.evaluate(carry, key))
+    # the run's own program: compiled from abstract arguments as the run compiled it (a call with
+    # the restored arrays, which are committed to their device, would lower another program)
+    metrics = jax.device_get(trainer.compile_evaluate(abstract_like(carry), key)(carry, key))
     labels = [config_lib.setting_label(s) for s in config.sweep_settings()]
     names = [f"{f'{label}, ' if config.is_sweep else ''}seed {i}" for label in labels
              for i in range(config.num_seeds)]
@@ -111,8 +107,25 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     if setting is not None:
         first = labels.index(setting) * config.num_seeds
         agents = agents[first:first + config.num_seeds]
-    return {"run_dir": str(run_dir), "env_steps": int(np.max(part["env_steps"])),
+    return {"run_dir": str(run_dir), "env_steps": int(np.max(carry.env_steps)),
             "episodes": config.eval_episodes, "agents": agents}
+
+
+def checkpoint_learner_part(run_dir, step: int, config, trainer):
+    """The learner's part of the carry at a run's checkpoint (`agent.learner_part`: its networks,
+    optimisers and step count, the config's hparams; not the buffer or the envs, which are not
+    restored), what the run's compiled evaluation takes."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdac_jax import checkpoint
+    from kdac_jax.agent import initial_key, learner_part, with_hyperparams
+
+    shapes = jax.eval_shape(trainer.init, initial_key(config))
+    part = checkpoint.restore_part(run_dir, step, {"train_state": shapes.train_state,
+                                                   "env_steps": shapes.env_steps})
+    restored = shapes.replace(train_state=part["train_state"], env_steps=jnp.asarray(part["env_steps"]))
+    return with_hyperparams(learner_part(restored), config)
 
 
 def report(scores: dict) -> str:

@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from kdac_jax.agent import (CHUNK_LENGTH, CompiledChunk, Trainer, TrainingCarry, add_step, chunk_metrics,
-                            ignore_trace, initial_key, make_agent, member_hyperparams, with_hyperparams)
+                            ignore_trace, initial_key, learner_part, make_agent, member_hyperparams,
+                            with_hyperparams)
 from kdac_jax.algorithms import make_learner
 from kdac_jax.envs import VectorEnv, make_vector_env
 from kdac_jax.evaluation import make_evaluator
@@ -24,7 +25,7 @@ from kdac_jax.sharding import carry_shardings, make_mesh, replicated, resolve_nu
 class MjxPrograms:
     """The jitted functions of one program shape (`make_mjx_programs`), which no value of a run
     enters as a constant: `init(key, hparams)`, `warmup(carry)`, `chunk(carry, length)`,
-    `evaluate(carry, key)`; `make_mjx_train` binds them to a run's values."""
+    `evaluate(learner_part(carry), key)`; `make_mjx_train` binds them to a run's values."""
 
     init: Callable
     warmup: Callable
@@ -47,7 +48,9 @@ def make_mjx_train(config, on_trace=ignore_trace, programs: MjxPrograms | None =
       cuts one; pacing trains pieces); `compile_chunk(carry)` returns it compiled ahead of time;
     - `evaluate(carry, key) -> metrics`: deterministic episodes with the learner's policy, and its
       value estimate (KDAC: Q_clip) at the visited state-actions against the discounted returns;
-      `compile_evaluate(carry, key)` returns it compiled ahead of time.
+      `compile_evaluate(carry, key)` returns it compiled ahead of time. Its program takes the
+      carry's `learner_part` (no buffer, envs or key), so a checkpoint's evaluation, which restores
+      no buffer or envs, is the run's program.
     The `compile_*` functions take concrete or abstract (`jax.ShapeDtypeStruct`) arguments, so they
     can run in threads while the warmup runs (`kdac_jax.runner`).
     `on_trace(name)` is called whenever `warmup`, `train_chunk` or `evaluate` is traced, that is
@@ -77,12 +80,15 @@ def make_mjx_train(config, on_trace=ignore_trace, programs: MjxPrograms | None =
     def run_chunk(carry: TrainingCarry, num_env_steps=config.chunk_env_steps):
         return programs.chunk(carry, jnp.asarray(num_env_steps, jnp.int32))
 
+    def compile_evaluate(carry: TrainingCarry, key):
+        compiled = programs.evaluate.lower(learner_part(carry), key).compile()
+        return lambda carry, key: compiled(learner_part(carry), key)
+
     return Trainer(init=init_carry, warmup=programs.warmup, train_chunk=run_chunk,
                    compile_chunk=lambda carry: CompiledChunk(
                        programs.chunk.lower(carry, CHUNK_LENGTH).compile(), config.chunk_env_steps),
-                   evaluate=programs.evaluate,
-                   compile_evaluate=lambda carry, key: programs.evaluate.lower(carry, key).compile(),
-                   learner=programs.learner, venv=programs.venv)
+                   evaluate=lambda carry, key: programs.evaluate(learner_part(carry), key),
+                   compile_evaluate=compile_evaluate, learner=programs.learner, venv=programs.venv)
 
 
 def make_mjx_programs(config, on_trace=ignore_trace) -> MjxPrograms:

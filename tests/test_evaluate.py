@@ -48,6 +48,30 @@ def test_evaluate_repeats_the_logged_final_evaluation_and_films_it(two_seed_run,
     assert np.isfinite(other["agents"][0]["eval/episode_return"])
 
 
+def test_a_checkpoints_evaluation_is_the_program_its_run_compiled(tmp_path, caplog):
+    """`score` restores the learner's part of a checkpoint (no buffer, no envs) and evaluates it
+    with the program the run compiled for its whole carry: the suite's compilation cache has it,
+    so nothing is compiled again. (3 episodes: an evaluation that no other test compiles.)"""
+    import logging
+
+    import jax
+
+    assert jax.config.jax_compilation_cache_dir, "the suite's compilation cache (tests/conftest.py)"
+    config = tiny_config(num_seeds=2, total_steps=1000, eval_episodes=3, output_dir=str(tmp_path),
+                         run_name="run")
+    caplog.set_level(logging.DEBUG, logger="jax._src.compiler")
+    misses = lambda: [r.getMessage() for r in caplog.records
+                      if "CACHE MISS for 'jit_evaluate'" in r.getMessage()]
+    run_dir = runner.new_run_dir(config)
+    runner.train(config, run_dir, progress=False)
+    assert len(misses()) == 1  # the run compiled it
+    scores = evaluate.score(run_dir)
+    assert len(misses()) == 1, misses()  # the checkpoint's evaluation did not
+    last = read_metrics(run_dir)[-1]
+    assert scores["agents"][1]["eval/episode_return"] == pytest.approx(
+        last["eval/episode_return/seed_1"], rel=1e-6)
+
+
 def test_a_filmed_episode_is_the_stepped_episode_up_to_its_first_done():
     """`episode_states` (one scanned program) gives the states that stepping from Python gives,
     and ends at the first done, or after `steps` steps."""

@@ -83,7 +83,7 @@ def test_runs_of_one_program_shape_share_its_functions_and_train_as_their_own(al
     assert {f for f in RUN_FIELDS if getattr(other, f) == getattr(base, f)} == set()
     assert all(other.traced_value(n) != base.traced_value(n) for n in base.sweepable)
     shared, alone = make_train(base), make_train(other)
-    assert alone.warmup is shared.warmup and alone.evaluate is shared.evaluate
+    assert alone.warmup is shared.warmup and alone.learner is shared.learner
     assert make_train(base, TraceCounter()).warmup is not shared.warmup  # a caller's on_trace: its own
     assert make_train(dataclasses.replace(base, buffer_size=3000)).warmup is not shared.warmup
 
