@@ -76,7 +76,7 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     import jax.numpy as jnp
     import numpy as np
 
-    from kdac_jax import checkpoint, config as config_lib
+    from kdac_jax import checkpoint, config as config_lib, runner
     from kdac_jax.agent import abstract_like, eval_key
     from kdac_jax.trainer import make_train
 
@@ -88,6 +88,7 @@ def score(run_dir, episodes: int | None = None, step: int | None = None,
     source, setting = _run_of(run_dir)
     saved = checkpoint.load_config(source, step)
     step = checkpoint.require_step(source, step)
+    runner.use_compilation_cache(saved)  # the run's --compilation_cache_dir has its evaluation
     config = dataclasses.replace(saved, eval_episodes=episodes or saved.eval_episodes).validate()
     trainer = make_train(config)
     carry = checkpoint_learner_part(source, step, config, trainer)

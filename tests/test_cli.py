@@ -1,6 +1,7 @@
 """`python train.py`: --help, overrides and the files of a run (bad input: test_bad_input_catalogue)."""
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -114,6 +115,13 @@ def test_compilation_cache_is_written_then_reused_by_a_run_that_differs_in_trace
     saved = yaml.safe_load((tmp_path / "b" / "config.yaml").read_text())
     for flag, value in zip(other_values[::2], other_values[1::2]):
         assert saved[flag[2:]] == pytest.approx(float(value)), flag
+    if algorithm == "kdac":  # scoring a checkpoint loads the run's evaluation from its cache
+        scored = subprocess.run([sys.executable, "-m", "kdac_jax.evaluate", str(tmp_path / "b")],
+                                capture_output=True, text=True, timeout=300,
+                                env={**os.environ, "JAX_DEBUG_LOG_MODULES": "jax._src.compiler"})
+        assert scored.returncode == 0, scored.stderr
+        assert "Persistent compilation cache hit for 'jit_evaluate'" in scored.stderr
+        assert "CACHE MISS for 'jit_evaluate'" not in scored.stderr
     if algorithm == "kdac":  # the control, once: an untraced field (a size) compiles its own programs
         third = run_cli(*flags, "--run_name", "c", "--critic_hidden", "8")
         assert third.returncode == 0, third.stderr
