@@ -21,7 +21,7 @@ train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
   [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
   echo "== $name (limit ${limit} s)"; local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
   (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
-  cp "$dir/metrics.jsonl" "$out/$name.metrics.jsonl" 2>/dev/null; cp "$dir/summary.json" "$out/$name.summary.json" 2>/dev/null; }
+  for f in metrics.jsonl summary.json config.yaml; do cp "$dir/$f" "$out/$name.$f" 2>/dev/null; done; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
 # lease: the default chunk, Brax SAC beside it, each speed option, then the update-only variants
 sections=${sections//lease/kdac_64 pallas_64 pallas_bf16_64 pallas_tests flat_64 sac_64 bf16_64 monotone_64 update sweep_sac}
@@ -48,7 +48,9 @@ for s in $sections; do
     algos_64) run algos_64 560 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 8 --algos kdac,ddpg,td3,sac,tqc,sdpg,brax_sac --sac_epoch_vec_steps 50 ;;  # the paper's Fig. 6, same trainer
     pallas_64) run pallas_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas ;;  # the target pass as one Pallas kernel
     pallas_bf16_64) run pallas_bf16_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas target_dtype=bfloat16 ;;
-    pallas_tests) echo "== pallas_tests"; (cd .. && timeout 120 python -m pytest -q -p no:cacheprovider tests/test_pallas_target.py -k compiled_kernel_equals_xla_on_the_gpu 2>&1 | tail -n 30 | tee "$out/pallas_tests.log") ;;  # the kernel compiled by Triton, against XLA
+    pallas_tests) echo "== pallas_tests"; (cd .. && start=$(date +%s)  # the kernel compiled by Triton, against XLA; -v names each test as it starts
+        timeout 180 python -m pytest -v -p no:cacheprovider tests/test_pallas_target.py -k compiled_kernel_equals_xla_on_the_gpu 2>&1 | tail -n 40
+        echo "pytest exit code ${PIPESTATUS[0]} (124: its 180 s limit) after $(( $(date +%s) - start )) s") | tee "$out/pallas_tests.log" ;;
     flat_64) run flat_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set flat_optimizer=true ;;  # Adam and Polyak over one flat buffer per network
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;
     sac_64) run sac_64 280 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --sac_epoch_vec_steps 50 --algos brax_sac ;;
