@@ -23,8 +23,10 @@ train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
   (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
   for f in metrics.jsonl summary.json config.yaml; do cp "$dir/$f" "$out/$name.$f" 2>/dev/null; done; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
-# lease: the default chunk, Brax SAC beside it, each speed option, then the update-only variants
-sections=${sections//lease/kdac_64 pallas_64 pallas_bf16_64 pallas_tests flat_64 sac_64 bf16_64 monotone_64 update sweep_sac}
+# lease: the default chunk and Brax SAC beside it, bfloat16 products (the one option that sped the chunk
+# up, 2026-12-21), what no lease has measured yet (the SAC sweep, the Pallas kernel's GPU test), then
+# the options already timed once and the update-only variants: what a budget cuts short is the last
+sections=${sections//lease/kdac_64 sac_64 bf16_64 sweep_sac pallas_tests pallas_bf16_64 monotone_64 pallas_64 flat_64 update}
 for s in $sections; do
   case $s in
     env) run env 240 env_throughput.py --envs ant,halfcheetah,walker2d --num_envs 64,1024,4096 --steps 200 ;;
