@@ -50,9 +50,11 @@ for s in $sections; do
     algos_64) run algos_64 560 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 8 --algos kdac,ddpg,td3,sac,tqc,sdpg,brax_sac --sac_epoch_vec_steps 50 ;;  # the paper's Fig. 6, same trainer
     pallas_64) run pallas_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas ;;  # the target pass as one Pallas kernel
     pallas_bf16_64) run pallas_bf16_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas target_dtype=bfloat16 ;;
-    pallas_tests) echo "== pallas_tests"; (cd .. && start=$(date +%s)  # the kernel compiled by Triton, against XLA; -v names each test as it starts
-        timeout 180 python -m pytest -v -p no:cacheprovider tests/test_pallas_target.py -k compiled_kernel_equals_xla_on_the_gpu 2>&1 | tail -n 40
-        echo "pytest exit code ${PIPESTATUS[0]} (124: its 180 s limit) after $(( $(date +%s) - start )) s") | tee "$out/pallas_tests.log" ;;
+    pallas_tests) limit=$(budget 180)  # the kernel compiled by Triton, against XLA; -v names each test as it starts
+        [ "$limit" -gt 0 ] || { echo "== pallas_tests skipped: the suite's BUDGET_S is spent"; continue; }
+        echo "== pallas_tests (limit ${limit} s)"; (cd .. && start=$(date +%s)
+        timeout "$limit" python -m pytest -v -p no:cacheprovider tests/test_pallas_target.py -k compiled_kernel_equals_xla_on_the_gpu 2>&1 | tail -n 40
+        echo "pytest exit code ${PIPESTATUS[0]} (124: its ${limit} s limit) after $(( $(date +%s) - start )) s") | tee "$out/pallas_tests.log" ;;
     flat_64) run flat_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set flat_optimizer=true ;;  # Adam and Polyak over one flat buffer per network
     kdac_64) run kdac_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac ;;
     sac_64) run sac_64 280 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --sac_epoch_vec_steps 50 --algos brax_sac ;;
