@@ -106,7 +106,7 @@ def test_a_program_compiled_ahead_of_time_is_the_program_that_a_call_compiles():
     (`abstract_like`); calling them with the arrays (`python -m kdac_jax.evaluate`, a notebook, a
     test) must lower the same program, or XLA and the persistent compilation cache see two and
     compile both. An array sharded over a mesh keeps its sharding."""
-    from kdac_jax.agent import CHUNK_LENGTH
+    from kdac_jax.agent import CHUNK_LENGTH, learner_part
     from kdac_jax.mjx_trainer import make_mjx_programs
     from kdac_jax.trainer import abstract_like, eval_key, initial_key
 
@@ -116,7 +116,9 @@ def test_a_program_compiled_ahead_of_time_is_the_program_that_a_call_compiles():
     ahead, called = abstract_like(carry), carry
     assert (programs.chunk.lower(ahead, CHUNK_LENGTH).as_text()
             == programs.chunk.lower(called, jnp.asarray(50, jnp.int32)).as_text())
-    assert programs.evaluate.lower(ahead, key).as_text() == programs.evaluate.lower(called, key).as_text()
+    # the evaluation program takes the carry's learner part, as the trainer passes it
+    assert (programs.evaluate.lower(learner_part(ahead), key).as_text()
+            == programs.evaluate.lower(learner_part(called), key).as_text())
     mesh = jax.sharding.Mesh(jax.devices()[:1], ("agents",))
     placed = jax.device_put(carry.env_steps, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     assert abstract_like(placed).sharding == placed.sharding
