@@ -35,11 +35,24 @@ def pytest_configure(config):
     if os.environ.get("PYTEST_XDIST_WORKER") or SUITE_CACHE_VAR in os.environ:
         return
     given = os.environ.get("XLA_FLAGS", "")
-    added = [f"--{name}={value}" for name, value in SUITE_XLA_FLAGS.items() if name not in given]
+    wanted = [f"--{name}={value}" for name, value in SUITE_XLA_FLAGS.items() if name not in given]
+    added = [flag for flag in wanted if xla_accepts(given, flag)] if wanted else []
+    for flag in sorted(set(wanted) - set(added)):
+        print(f"tests: this jaxlib's XLA does not know {flag}; the suite runs without it")
     os.environ["XLA_FLAGS"] = " ".join([given, *added]).strip()
     os.environ[SUITE_CACHE_VAR] = tempfile.mkdtemp(prefix="kdac-test-jax-cache-")
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     config._kdac_suite_cache = os.environ[SUITE_CACHE_VAR]
+
+
+def xla_accepts(given: str, flag: str) -> bool:
+    """Whether this jaxlib's XLA starts with `flag` added to XLA_FLAGS: XLA aborts the process on a
+    flag it does not know (a newer jaxlib dropped `xla_cpu_use_fusion_emitters`; pytest then died
+    while collecting, without a message), so each flag is tried once in a CPU-only subprocess."""
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices('cpu')"],
+                           env={**os.environ, "XLA_FLAGS": f"{given} {flag}".strip(),
+                                "JAX_PLATFORMS": "cpu"}, capture_output=True)
+    return probe.returncode == 0
 
 
 SLOW_MODULES = {"test_mjx_smoke", "test_notebooks", "test_faults", "test_run_lifecycle",
