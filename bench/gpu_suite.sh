@@ -2,15 +2,15 @@
 # The GPU measurements of docs/BENCHMARKS.md, one section per argument (all by default), each with its
 # own time limit so one slow section cannot take the others down, and all of them together inside
 # BUDGET_S seconds (default 540: one GPU command): a section is cut to what is left, and skipped when
-# under 30 s is left. Each section writes its JSON as it ends. Results: $OUT (or bench/results).
+# under 30 s is left. Each section writes its JSON as it ends. Results: bench/results, or on the device
+# one $OUT/gpu_suite.tar of them all, repacked after each section (bench/gpu_out.sh says why).
 #   bash bench/gpu_suite.sh env kdac_sac_64 kdac_sac_1024
 #   bash bench/gpu_suite.sh lease    # what every lease starts with: the same-lease speed table
 set -u
 deadline=$(( $(date +%s) + ${BUDGET_S:-540} ))
 # the limit a section may take: its own, cut to what is left of BUDGET_S (0: skip it)
 budget() { local left=$(( deadline - $(date +%s) )); if [ "$left" -lt 30 ]; then echo 0; elif [ "$1" -lt "$left" ]; then echo "$1"; else echo "$left"; fi; }
-out=${OUT:-bench/results}
-mkdir -p "$out" && out=$(cd "$out" && pwd)
+. "$(dirname "$0")/gpu_out.sh" gpu_suite bench/results  # on the device: one $OUT/gpu_suite.tar
 cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 run() { local name=$1 limit; limit=$(budget "$2"); shift 2
@@ -65,4 +65,5 @@ for s in $sections; do
     gym_halfcheetah) train_run gym_halfcheetah 400 --env gym:HalfCheetah-v5 --total_steps ${GYM_STEPS:-100000} --eval_every 25000 ;;
     *) echo "unknown section $s" ;;
   esac
+  pack
 done

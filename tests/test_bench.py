@@ -174,3 +174,25 @@ def test_baseline_return_script_scores_random_and_zero_actions():
         assert result[policy]["episode_length"] == 50  # point_mass never terminates
         assert np.isfinite(result[policy]["return"]) and result[policy]["return_std"] > 0
     assert result["random"]["return"] != result["zero"]["return"]
+
+
+def test_gpu_scripts_bring_back_one_tar_of_every_section_within_the_device_tools_file_limit(tmp_path):
+    """The device tool returns at most 8 files from $OUT; a lease suite writes a dozen."""
+    sections = " ".join(f"s{i}" for i in range(12))
+    script = (f'. "{BENCH}/gpu_out.sh" suite "{tmp_path}/here"\n'
+              f'for s in {sections}; do echo "$s" > "$out/$s.json"; pack; done\n')
+    device_out = tmp_path / "device_out"
+    device_out.mkdir()
+    env = {"PATH": "/usr/bin:/bin", "OUT": str(device_out), "GPU_STAGE": str(tmp_path / "stage")}
+    subprocess.run(["bash", "-c", script], check=True, env=env, cwd=tmp_path)
+    assert [p.name for p in device_out.iterdir()] == ["suite.tar"]
+    import tarfile
+
+    with tarfile.open(device_out / "suite.tar") as tar:
+        names = sorted(pathlib.PurePath(n).name for n in tar.getnames() if n.endswith(".json"))
+        assert names == sorted(f"s{i}.json" for i in range(12))
+        assert tar.extractfile("./s11.json").read() == b"s11\n"
+    assert not (tmp_path / "here").exists()
+    # without $OUT (here) the files are written where the script says, as they are
+    subprocess.run(["bash", "-c", script], check=True, env={"PATH": "/usr/bin:/bin"}, cwd=tmp_path)
+    assert sorted(p.name for p in (tmp_path / "here").iterdir()) == sorted(f"s{i}.json" for i in range(12))
