@@ -13,13 +13,14 @@ budget() { local left=$(( deadline - $(date +%s) )); if [ "$left" -lt 30 ]; then
 . "$(dirname "$0")/gpu_out.sh" gpu_suite bench/results  # on the device: one $OUT/gpu_suite.tar
 cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-run() { local name=$1 limit; limit=$(budget "$2"); shift 2
-  [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
-  echo "== $name (limit ${limit} s)"; timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
+# starts section NAME: sets `limit` to its own LIMIT cut to the budget, or says it is skipped (status 1)
+section() { limit=$(budget "$2"); [ "$limit" -gt 0 ] || { echo "== $1 skipped: the suite's BUDGET_S is spent"; return 1; }
+  echo "== $1 (limit ${limit} s)"; }
+run() { local name=$1 limit; section "$name" "$2" || return 0; shift 2
+  timeout "$limit" python "$@" --out "$out/$name.json" 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp; }
 # a timed run of the real trainer (train.py); its log and summary are copied to $out/<name>.*
-train_run() { local name=$1 limit; limit=$(budget "$2"); shift 2
-  [ "$limit" -gt 0 ] || { echo "== $name skipped: the suite's BUDGET_S is spent"; return; }
-  echo "== $name (limit ${limit} s)"; local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
+train_run() { local name=$1 limit; section "$name" "$2" || return 0; shift 2
+  local dir=/tmp/kdac_runs/$name; rm -rf "$dir"
   (cd .. && timeout "$limit" python train.py "$@" --output_dir /tmp/kdac_runs --run_name "$name" --no_progress 2>&1 | grep --line-buffered -v -e Warning -e warn -e 'import warp' -e mujoco_warp)
   for f in metrics.jsonl summary.json config.yaml; do cp "$dir/$f" "$out/$name.$f" 2>/dev/null; done; }
 sections=${*:-env kdac_sac_64 kdac_sac_1024}
@@ -50,9 +51,8 @@ for s in $sections; do
     algos_64) run algos_64 560 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 8 --algos kdac,ddpg,td3,sac,tqc,sdpg,brax_sac --sac_epoch_vec_steps 50 ;;  # the paper's Fig. 6, same trainer
     pallas_64) run pallas_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas ;;  # the target pass as one Pallas kernel
     pallas_bf16_64) run pallas_bf16_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set target_mlp=pallas target_dtype=bfloat16 ;;
-    pallas_tests) limit=$(budget 180)  # the kernel compiled by Triton, against XLA; -v names each test as it starts
-        [ "$limit" -gt 0 ] || { echo "== pallas_tests skipped: the suite's BUDGET_S is spent"; continue; }
-        echo "== pallas_tests (limit ${limit} s)"; (cd .. && start=$(date +%s)
+    pallas_tests) section pallas_tests 180 || continue  # the kernel compiled by Triton, against XLA; -v names each test as it starts
+        (cd .. && start=$(date +%s)
         timeout "$limit" python -m pytest -v -p no:cacheprovider tests/test_pallas_target.py -k compiled_kernel_equals_xla_on_the_gpu 2>&1 | tail -n 40
         echo "pytest exit code ${PIPESTATUS[0]} (124: its ${limit} s limit) after $(( $(date +%s) - start )) s") | tee "$out/pallas_tests.log" ;;
     flat_64) run flat_64 150 train_throughput.py --env ant --num_envs 64 --updates_per_env_step 64 --seconds 10 --algos kdac --set flat_optimizer=true ;;  # Adam and Polyak over one flat buffer per network

@@ -36,7 +36,9 @@ def pytest_configure(config):
         return
     given = os.environ.get("XLA_FLAGS", "")
     wanted = [f"--{name}={value}" for name, value in SUITE_XLA_FLAGS.items() if name not in given]
-    added = [flag for flag in wanted if xla_accepts(given, flag)] if wanted else []
+    # one probe when XLA knows them all (the usual case), else one per flag
+    added = (wanted if not wanted or xla_accepts(given, " ".join(wanted))
+             else [flag for flag in wanted if xla_accepts(given, flag)])
     for flag in sorted(set(wanted) - set(added)):
         print(f"tests: this jaxlib's XLA does not know {flag}; the suite runs without it")
     os.environ["XLA_FLAGS"] = " ".join([given, *added]).strip()
@@ -45,12 +47,12 @@ def pytest_configure(config):
     config._kdac_suite_cache = os.environ[SUITE_CACHE_VAR]
 
 
-def xla_accepts(given: str, flag: str) -> bool:
-    """Whether this jaxlib's XLA starts with `flag` added to XLA_FLAGS: XLA aborts the process on a
+def xla_accepts(given: str, flags: str) -> bool:
+    """Whether this jaxlib's XLA starts with `flags` added to XLA_FLAGS: XLA aborts the process on a
     flag it does not know (a newer jaxlib dropped `xla_cpu_use_fusion_emitters`; pytest then died
-    while collecting, without a message), so each flag is tried once in a CPU-only subprocess."""
+    while collecting, without a message), so they are tried once in a CPU-only subprocess."""
     probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices('cpu')"],
-                           env={**os.environ, "XLA_FLAGS": f"{given} {flag}".strip(),
+                           env={**os.environ, "XLA_FLAGS": f"{given} {flags}".strip(),
                                 "JAX_PLATFORMS": "cpu"}, capture_output=True)
     return probe.returncode == 0
 

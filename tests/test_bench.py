@@ -5,6 +5,7 @@ import pathlib
 import shutil
 import subprocess
 import sys
+import tarfile
 
 import numpy as np
 import pytest
@@ -186,8 +187,6 @@ def test_gpu_scripts_bring_back_one_tar_of_every_section_within_the_device_tools
     env = {"PATH": "/usr/bin:/bin", "OUT": str(device_out), "GPU_STAGE": str(tmp_path / "stage")}
     subprocess.run(["bash", "-c", script], check=True, env=env, cwd=tmp_path)
     assert [p.name for p in device_out.iterdir()] == ["suite.tar"]
-    import tarfile
-
     with tarfile.open(device_out / "suite.tar") as tar:
         names = sorted(pathlib.PurePath(n).name for n in tar.getnames() if n.endswith(".json"))
         assert names == sorted(f"s{i}.json" for i in range(12))
