@@ -297,6 +297,45 @@ def resume_config(run_dir, overrides: dict) -> config_lib.RunConfig:
     return requested
 
 
+def edited_config_note(run_dir) -> str | None:
+    """A warning for a resume whose config.yaml no longer says what its newest checkpoint trained
+    (hand-edited, damaged, or written by a resume stopped before its next checkpoint): a resume
+    trains with the checkpoint's config and its own flags and rewrites config.yaml after its first
+    chunk, so an edit there would be silently ignored, then lost. None where they agree (a field
+    the file leaves out, or another algorithm's, is not compared) or no checkpoint holds a config."""
+    run_dir = pathlib.Path(run_dir)
+    try:
+        saved, step = checkpoint.newest_config(run_dir)
+    except checkpoint.CheckpointError:
+        return None
+    path = run_dir / "config.yaml"
+    after = ("a resume trains with the checkpoint's config and this command's flags, never "
+             "config.yaml, which records what trains and is written again after the first chunk")
+    try:
+        written = {k: list(v) if isinstance(v, tuple) else v
+                   for k, v in config_lib.load_yaml(path, allow_empty=False).items()}
+    except config_lib.ConfigError as err:
+        reason = " ".join(str(err).split())
+        return (f"warning: {path} cannot be read as the run's config ({reason}); {after}; "
+                f"Ctrl-C now keeps config.yaml as it is")
+    trained = yaml.safe_load(yaml.safe_dump(config_lib.to_dict(saved)))
+    foreign = set(config_lib.foreign_fields(saved.algorithm))
+    differing = [k for k in written if k in trained and k not in foreign and written[k] != trained[k]]
+    if not differing:
+        return None
+    shown = ", ".join(f"{k} (config.yaml {written[k]!r}, checkpoint {trained[k]!r})" for k in differing[:5])
+    more = f" and {len(differing) - 5} more" if len(differing) > 5 else ""
+    flag = differing[0]
+    return (f"warning: {path} differs from the config saved with the checkpoint at env step "
+            f"{step:,} in {shown}{more} (an edit, or a resume with flags stopped before its next "
+            f"checkpoint): {after}; to change a field pass its flag (--{flag} "
+            f"{_flag_value(written[flag])}); Ctrl-C now keeps config.yaml as it is")
+
+
+def _flag_value(value) -> str:
+    return " ".join(map(str, value)) if isinstance(value, list) else str(value)
+
+
 def _refuse_logs_without_checkpoint(run_dir: pathlib.Path) -> None:
     """A run dir that trained but lost its checkpoints (checkpoints/ missing or not a folder, or a
     summary.json of an ended run beside an empty one) is refused: restarting it from scratch would

@@ -29,8 +29,8 @@ from kdac_jax.evaluation import make_action_baseline
 from kdac_jax.files import write_atomic
 from kdac_jax.metrics_log import MetricsLog, WandbLog, incomplete_tail, read_metrics
 from kdac_jax.records import SettingLogs, by_setting
-from kdac_jax.run_dir import (RunDirError, claim, finished_at, new_run_dir, release, resume_command,
-                              resume_config, summarize, write_setting_dirs, write_summary)
+from kdac_jax.run_dir import (RunDirError, claim, edited_config_note, finished_at, new_run_dir, release,
+                              resume_command, resume_config, summarize, write_setting_dirs, write_summary)
 from kdac_jax.trainer import abstract_like, eval_key, initial_key, make_train
 
 __all__ = ["NonFiniteError", "RunDirError", "Stopped", "finished_at", "final_line", "new_run_dir",
@@ -130,6 +130,9 @@ def _prepare(config, run_dir, resume: bool, start: float) -> _Ready:
     """Setup: builds the jitted functions, restores the newest good checkpoint (resume) or runs the
     warmup, and compiles the training chunk (one program for every length) and the evaluation
     ahead of time."""
+    note = edited_config_note(run_dir) if resume else None
+    if note:
+        _say(note)
     _say(f"compiling the training chunk and the evaluation"
          f"{'' if resume else f', then {config.warmup_env_steps * config.num_envs:,} warmup steps'} ...")
     trainer = make_train(config)

@@ -15,6 +15,7 @@ import time
 
 import jax
 import pytest
+import yaml
 
 from kdac_jax import checkpoint, cli, runner
 from kdac_jax import run_dir as run_dir_lib
@@ -101,10 +102,21 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     assert "compiling" not in proc.stderr and hashes(run_dir) == before
     first = json.loads((run_dir / "summary.json").read_text())
 
+    # a hand edit of config.yaml is not what a resume reads: it says so before compiling, trains
+    # the checkpoint's value and records that one
+    trained_lr = yaml.safe_load((run_dir / "config.yaml").read_text())["actor_lr"]
+    edited = (run_dir / "config.yaml").read_text().replace(f"actor_lr: {trained_lr}\n", "actor_lr: 0.123\n")
+    assert "actor_lr: 0.123" in edited
+    (run_dir / "config.yaml").write_text(edited)
     # the extension also switches the products to bfloat16: the parameters are float32 either way
     proc = train("--resume", str(run_dir), "--total_steps", "1500", "--matmul_dtype", "bfloat16",
                  "--no_progress")
     assert proc.returncode == 0, proc.stderr
+    warning = next(line for line in proc.stderr.splitlines() if "differs from the config saved" in line)
+    assert f"actor_lr (config.yaml 0.123, checkpoint {trained_lr!r})" in warning, warning
+    assert "--actor_lr 0.123" in warning and "matmul_dtype" not in warning and "total_steps" not in warning
+    assert proc.stderr.index(warning) < proc.stderr.index("compiling")
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["actor_lr"] == trained_lr
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] == 1500 and checkpoint.latest_step(run_dir) == 1500
     assert "matmul_dtype: bfloat16" in (run_dir / "config.yaml").read_text()
@@ -122,6 +134,22 @@ def test_resume_of_a_finished_run_changes_nothing_then_extends_it(finished, tmp_
     assert (f"compile and warmup {summary['compile_s']:.1f} s in all segments, "
             f"{summary['segment_compile_s']:.1f} s in this one") in proc.stdout
     assert 0 < summary["segment_compile_s"] < summary["compile_s"]
+
+
+def test_a_config_yaml_that_does_not_read_or_agree_with_the_checkpoint_is_named(finished, tmp_path):
+    """What a resume would warn of, read from the run's files alone (no compile): nothing for the
+    run as it was written, the reason for a file that is no longer YAML, the fields that differ."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished[0], run_dir)
+    assert run_dir_lib.edited_config_note(run_dir) is None
+    text = (run_dir / "config.yaml").read_text()
+    (run_dir / "config.yaml").write_text(text + "discount: [\n")
+    note = run_dir_lib.edited_config_note(run_dir)
+    assert note.startswith(f"warning: {run_dir / 'config.yaml'} cannot be read") and "not valid YAML" in note
+    assert "\n" not in note and "never config.yaml" in note
+    (run_dir / "config.yaml").write_text(text.replace("discount: 0.99\n", "discount: 0.5\n"))
+    note = run_dir_lib.edited_config_note(run_dir)
+    assert "at env step 1,132 in discount (config.yaml 0.5, checkpoint 0.99)" in note, note
 
 
 def test_signal_while_compiling_exits_cleanly_and_the_dir_starts_again(tmp_path):
