@@ -247,8 +247,8 @@ def main(argv=None):
 
     for item in args.group:
         label, _, dirs = item.partition("=")
-        if not dirs:
-            parser.error(f"--group {item!r} must look like LABEL=DIR[,DIR...]")
+        if not label.strip() or not dirs or "" in dirs.split(","):  # a blank label, an empty DIR
+            parser.error(f"--group {item!r} must look like LABEL=DIR[,DIR...], with a label and no empty DIR")
         missing = [d for d in dirs.split(",") if not (pathlib.Path(d) / "metrics.jsonl").is_file()]
         if missing:
             parser.error(f"no metrics.jsonl in {', '.join(missing)}")

@@ -158,6 +158,8 @@ def test_no_curve_is_silently_dropped_and_bad_outputs_are_refused_up_front(tmp_p
     a, b = fake_run(tmp_path / "a", {0: [1, 2, 3]}), fake_run(tmp_path / "b", {0: [4, 5, 6]})
     out = ["--out", str(tmp_path / "p")]
     assert "the label 'A' is given twice" in _refused(["--group", f"A={a}", "--group", f"A={b}", *out], capsys)
+    for blank in (f"={a}", f" ={a}", f"A={a},", f"A={a},,{b}"):  # no label, or an empty DIR (the cwd)
+        assert "with a label and no empty DIR" in _refused(["--group", blank, *out], capsys), blank
     fake_run(tmp_path / "s" / "sweep" / "eta=1", {0: [1, 2, 3]})
     (tmp_path / "s" / "metrics.jsonl").write_text((a / "metrics.jsonl").read_text())
     err = _refused(["--group", f"S={tmp_path / 's'}", *out], capsys)
