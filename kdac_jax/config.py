@@ -6,6 +6,7 @@ algorithm's own, declared in its settings module and registered in `kdac_jax.alg
 module holds no algorithm's fields and names no algorithm."""
 
 import dataclasses
+import difflib
 import fractions
 import functools
 import importlib.util
@@ -599,11 +600,20 @@ def field_docs(algorithm: str | None = None) -> dict[str, str]:
     return docs
 
 
+def close_fields(unknown: list) -> str:
+    """For unknown field names: the closest known field to each where one is close, as
+    " ('num_env': did you mean num_envs?)", else ''."""
+    hints = [f"{name!r}: did you mean {match[0]}?" for name in unknown
+             for match in [difflib.get_close_matches(str(name), field_names(), n=1)] if match]
+    return f" ({'; '.join(hints)})" if hints else ""
+
+
 def parse_value(name: str, text: str):
     """Parses a command-line string for field `name` into its typed value: YAML syntax, except that
     a text field takes the text as given (`exp #3`, `null`, `2024` are names, not YAML)."""
     if name not in field_names():
-        raise ConfigError(f"unknown config field {name!r}; known fields: {', '.join(field_names())}")
+        raise ConfigError(f"unknown config field {name!r}{close_fields([name])}; known fields: "
+                          f"{', '.join(field_names())}")
     if typing.get_type_hints(RunConfig)[name] is str:
         return text
     try:
@@ -712,7 +722,7 @@ def load_yaml(path, allow_empty: bool = True) -> dict:
                           f"{' (it is empty)' if raw is None else ''}")
     unknown = sorted((k for k in raw if k not in field_names()), key=str)
     if unknown:
-        raise ConfigError(f"config file {str(path)!r} has unknown keys {unknown}; "
+        raise ConfigError(f"config file {str(path)!r} has unknown keys {unknown}{close_fields(unknown)}; "
                           f"known fields: {', '.join(field_names())}")
     return {k: _coerce(k, v) for k, v in raw.items()}
 
@@ -727,7 +737,8 @@ def make_config(overrides: dict | None = None, config_file=None) -> RunConfig:
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - set(field_names()))
     if unknown:
-        raise ConfigError(f"unknown config fields {unknown}; known fields: {', '.join(field_names())}")
+        raise ConfigError(f"unknown config fields {unknown}{close_fields(unknown)}; known fields: "
+                          f"{', '.join(field_names())}")
     from_file = load_yaml(config_file_path(config_file)) if config_file else {}
     for name in ("env", "algorithm"):  # they pick the presets, so they are checked first
         given = {**from_file, **overrides}
@@ -757,7 +768,7 @@ def to_dict(config: RunConfig) -> dict:
 def from_dict(values: dict) -> RunConfig:
     unknown = sorted(set(values) - set(field_names()))
     if unknown:
-        raise ConfigError(f"unknown config fields {unknown}")
+        raise ConfigError(f"unknown config fields {unknown}{close_fields(unknown)}")
     return RunConfig(**{k: _coerce(k, v) for k, v in values.items()}).validate()
 
 

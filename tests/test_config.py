@@ -98,6 +98,14 @@ def test_unknown_fields_and_yaml_keys_are_errors(tmp_path):
     path.write_text("env: ant\nnum_quantile: 10\n")
     with pytest.raises(ConfigError, match="unknown keys \\['num_quantile'\\]"):
         load_yaml(path)
+    # a near miss is named with the field it is close to; a name close to none gets no guess
+    with pytest.raises(ConfigError, match="'num_quantile': did you mean num_quantiles\\?"):
+        load_yaml(path)
+    with pytest.raises(ConfigError, match="'num_env': did you mean num_envs\\?"):
+        make_config({"num_env": 4})
+    with pytest.raises(ConfigError) as refused:
+        make_config({"zzzzzz": 4})
+    assert "did you mean" not in str(refused.value)
     path.write_text("env: [ant\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_yaml(path)
