@@ -135,7 +135,10 @@ def main(argv=None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return EXIT_BAD_INPUT
     parser = build_parser(env, algorithm)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # argparse's own error, with the field a mistyped flag is close to
+        names = [arg[2:].split("=")[0] for arg in unknown if arg.startswith("--")]
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}{config_lib.close_fields(names)}")
     import jax
     from absl import logging as absl_logging
 
