@@ -282,8 +282,27 @@ def use_compilation_cache(config) -> None:
     program is kept, however fast it compiled (JAX's default skips those under 1 s, so whether a
     small program was cached depended on the machine's load)."""
     if config.compilation_cache_dir:
+        _check_cache_dir(config.compilation_cache_dir)
         jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def _check_cache_dir(folder: str) -> None:
+    """A local cache folder this process cannot make or write is refused: JAX would compile
+    everything again, every run, without a word. (A remote path, `gs://...`, is left to JAX.)"""
+    if "://" in folder:
+        return
+    path = pathlib.Path(folder)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        reason = err.strerror or str(err)
+    else:
+        if os.access(path, os.W_OK | os.X_OK):
+            return
+        reason = "not writable by this process"
+    raise config_lib.ConfigError(f"compilation_cache_dir={folder!r} cannot be used: {reason}; give a "
+                                 "folder this process can write, or leave it empty (no cache)")
 
 
 def _train(config, run_dir, resume, progress, max_chunks, on_record, stop):
