@@ -165,6 +165,9 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     _check_train_arguments(config, run_dir, progress_fn)
     from kdac_jax import runner  # heavy (jax, brax): imported on first use
 
+    if run_dir is not None and str(run_dir).startswith("~"):  # the user's home, not a folder named ~
+        run_dir = pathlib.Path(run_dir).expanduser()
+
     if resume:
         if run_dir is None:
             raise config_lib.ConfigError("resume=True needs the run_dir to resume")
@@ -235,6 +238,8 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     from kdac_jax import checkpoint
     from kdac_jax import run_dir as run_dir_lib
 
+    if str(run_dir).startswith("~"):
+        run_dir = pathlib.Path(run_dir).expanduser()
     part = run_dir_lib.setting_of(run_dir)
     if part is None:
         return checkpoint.load_policy(run_dir, step, seed_index)

@@ -149,6 +149,8 @@ def main(argv=None) -> int:
     try:
         overrides = parse_overrides(args)
         if args.resume is not None:
+            if args.resume.startswith("~"):  # --resume=~/runs/x: no shell expands it
+                args.resume = str(pathlib.Path(args.resume).expanduser())
             config = _resume_config(args, overrides)
             run_dir = args.resume
             done_at = runner.finished_at(run_dir, config)

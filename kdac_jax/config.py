@@ -11,6 +11,7 @@ import fractions
 import functools
 import importlib.util
 import math
+import os
 import pathlib
 import re
 import struct
@@ -193,7 +194,7 @@ class SharedFields:
     """Folder for JAX's persistent compilation cache: a later run of the same shapes and settings
     (another seed, a resume) loads its compiled programs instead of compiling again; empty: off."""
     output_dir: str = "runs"
-    """Folder under which each run gets its own directory."""
+    """Folder under which each run gets its own directory (a leading ~ is your home folder)."""
     run_name: str = ""
     """Name of this run's directory; empty means `<algorithm>-<env>-s<seed>-<timestamp>`."""
     wandb_project: str = ""
@@ -639,11 +640,19 @@ def int_argument(name: str, value, meaning: str, optional: bool = False) -> int 
     raise ConfigError(f"{name}={value!r} is invalid: must be {meaning}{' or None' if optional else ''}")
 
 
+PATH_FIELDS = ("output_dir", "compilation_cache_dir")
+"""Fields that name a folder: a leading `~` is the user's home, as a shell would expand it where
+it does not (`--output_dir=~/runs`, a YAML file, the API), never a folder named `~`."""
+
+
 def _coerce(name: str, value):
     """`value` as field `name`'s type where that is exact, as the CLI and YAML give it: a numpy
-    scalar as its Python value, an integral float for an int (1e6), a list for a tuple of ints."""
+    scalar as its Python value, an integral float for an int (1e6), a list for a tuple of ints,
+    `~` expanded in a folder (`PATH_FIELDS`)."""
     hint = typing.get_type_hints(RunConfig)[name]
     value = _plain(value)
+    if name in PATH_FIELDS and isinstance(value, str) and value.startswith("~"):
+        return os.path.expanduser(value)
     if isinstance(value, (list, tuple)):
         value = [_plain(v) for v in value]
         value = [int(v) if isinstance(v, float) and v.is_integer() else v for v in value]

@@ -22,15 +22,16 @@ SMALL = {**TINY, "total_steps": 1000, "actor_hidden": (16,), "critic_hidden": (1
          "num_quantiles": 4, "mc_samples": 2, "update_ratio": 0.25, "eval_every": 400}
 
 
-def test_train_resume_and_load_policy_from_python(tmp_path, capfd):
+def test_train_resume_and_load_policy_from_python(tmp_path, capfd, monkeypatch):
     seen = []
-    summary = kdac_jax.train(SMALL, run_dir=tmp_path / "api", progress=False, progress_fn=seen.append)
+    monkeypatch.setenv("HOME", str(tmp_path))  # "~/api" is the user's home, never a folder named ~
+    summary = kdac_jax.train(SMALL, run_dir="~/api", progress=False, progress_fn=seen.append)
     run_dir = tmp_path / "api"
     assert summary["finished"] and summary["env_steps"] == 1000
     assert json.loads((run_dir / "summary.json").read_text()) == summary
     assert [r["env_steps"] for r in seen] == [r["env_steps"] for r in read_metrics(run_dir)]
-    assert (run_dir / "config.yaml").is_file()
-    assert kdac_jax.train(None, run_dir=run_dir, resume=True) == summary  # finished: unchanged
+    assert (run_dir / "config.yaml").is_file() and not (ROOT / "~").exists()
+    assert kdac_jax.train(None, run_dir="~/api", resume=True) == summary  # finished: unchanged
 
     # the CLI extends the run the API started, and the API reads the result back
     proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir),
@@ -39,7 +40,7 @@ def test_train_resume_and_load_policy_from_python(tmp_path, capfd):
     assert proc.returncode == 0, proc.stderr
     assert checkpoint.latest_step(run_dir) == 1400
     capfd.readouterr()
-    policy, config = kdac_jax.load_policy(run_dir)
+    policy, config = kdac_jax.load_policy("~/api")
     # no third-party chatter: absl's "Given directory is read only", Orbax's sharding UserWarning
     assert capfd.readouterr().err == ""
     assert config.total_steps == 1400 and config == kdac_jax.make_config({**SMALL, "total_steps": 1400,

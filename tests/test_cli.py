@@ -26,6 +26,13 @@ def run_cli(*args, cwd=ROOT):
                           capture_output=True, text=True, timeout=300)
 
 
+def test_resume_with_a_tilde_after_the_equals_sign_is_in_the_home_folder(tmp_path, monkeypatch, capsys):
+    """`--resume=~/runs/x` reaches Python unexpanded: it names the home folder's run."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert cli.main(["--resume=~/runs/missing"]) == 2
+    assert f"--resume {str(tmp_path / 'runs' / 'missing')!r}: no run there" in capsys.readouterr().err
+
+
 def test_help_documents_every_flag():
     proc = run_cli("--help")
     assert proc.returncode == 0

@@ -89,6 +89,19 @@ def test_bad_values_name_field_and_range(override, message):
         tiny_config(**override)
 
 
+def test_a_folder_field_starting_with_a_tilde_is_in_the_home_folder(tmp_path, monkeypatch):
+    """`--output_dir=~/runs` reaches Python unexpanded (no shell expands a tilde after `=`), as a
+    YAML file's or the API's `~` does: the user's home, not a new folder named `~`."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    config = make_config({"output_dir": "~/runs", "compilation_cache_dir": "~/cache"})
+    assert (config.output_dir, config.compilation_cache_dir) == (str(tmp_path / "runs"), str(tmp_path / "cache"))
+    path = tmp_path / "c.yaml"
+    path.write_text("output_dir: ~/from_yaml\n")
+    assert make_config({}, path).output_dir == str(tmp_path / "from_yaml")
+    assert make_config({"output_dir": "runs/~x"}).output_dir == "runs/~x"  # only a leading ~
+    assert make_config({"run_name": "~x"}).run_name == "~x"  # a name, not a folder path
+
+
 def test_unknown_fields_and_yaml_keys_are_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config fields \\['etaa'\\]"):
         make_config({"etaa": 1.0})
