@@ -601,6 +601,13 @@ def field_docs(algorithm: str | None = None) -> dict[str, str]:
     return docs
 
 
+def closest_name(name: str, known) -> str | None:
+    """The known name closest to `name` (case aside) where one is close: a typo's likely meaning."""
+    by_lower = {k.lower(): k for k in known}
+    match = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1)
+    return by_lower[match[0]] if match else None
+
+
 def close_fields(unknown: list) -> str:
     """For unknown field names: the closest known field to each where one is close, as
     " ('num_env': did you mean num_envs?)", else ''."""

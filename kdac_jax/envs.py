@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from kdac_jax.config import ConfigError, is_host_env
+from kdac_jax.config import ConfigError, closest_name, is_host_env
 from kdac_jax.host_envs import host_env_sizes, make_gym_env
 from kdac_jax.replay_buffer import Transition
 
@@ -132,7 +132,7 @@ def make_env(name: str, backend: str = "mjx"):
         return LOCAL_ENVS[name]()
     brax_envs = _brax_envs()
     if name not in brax_envs._envs:
-        raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}")
+        raise _unknown_env(name)
     with warnings.catch_warnings():  # brax's loader says brax itself is unmaintained; we use MJX
         warnings.filterwarnings("ignore", message="Brax System, piplines and environments are not")
         return brax_envs.get_environment(name, backend=backend)
@@ -143,8 +143,14 @@ def check_env_name(name: str) -> None:
     if is_host_env(name):
         make_gym_env(name, episode_length=1).close()
     elif name not in LOCAL_ENVS and name not in available_envs():
-        raise ConfigError(f"env={name!r} is unknown; available: {', '.join(available_envs())}, "
-                          f"or gym:<id> for a gymnasium env (e.g. gym:HalfCheetah-v5)")
+        raise _unknown_env(name)
+
+
+def _unknown_env(name: str) -> ConfigError:
+    close = closest_name(name, available_envs())
+    return ConfigError(f"env={name!r} is unknown{f' (did you mean {close}?)' if close else ''}; "
+                       f"available: {', '.join(available_envs())}, or gym:<id> for a gymnasium env "
+                       "(e.g. gym:HalfCheetah-v5)")
 
 
 def observation_size(env) -> int:

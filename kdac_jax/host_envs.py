@@ -8,7 +8,7 @@ sets `terminated`: reaching the time limit (`episode_length`) truncates and boot
 
 import numpy as np
 
-from kdac_jax.config import HOST_ENV_PREFIX, ConfigError
+from kdac_jax.config import HOST_ENV_PREFIX, ConfigError, closest_name
 from kdac_jax.replay_buffer import Transition
 
 PAPER_TASKS = ("Ant-v5", "HalfCheetah-v5", "Swimmer-v5", "Walker2d-v5", "BipedalWalker-v3")
@@ -29,7 +29,9 @@ def make_gym_env(name: str, episode_length: int, **kwargs):
     gym = _gymnasium()
     env_id = name[len(HOST_ENV_PREFIX):]
     if env_id not in gym.registry:
-        raise ConfigError(f"env={name!r} is not a registered gymnasium environment; the paper's tasks: "
+        close = closest_name(env_id, gym.registry)
+        raise ConfigError(f"env={name!r} is not a registered gymnasium environment"
+                          f"{f' (did you mean {HOST_ENV_PREFIX}{close}?)' if close else ''}; the paper's tasks: "
                           + ", ".join(HOST_ENV_PREFIX + t for t in PAPER_TASKS))
     try:
         env = gym.make(env_id, max_episode_steps=episode_length, **kwargs)

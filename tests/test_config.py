@@ -102,6 +102,16 @@ def test_a_folder_field_starting_with_a_tilde_is_in_the_home_folder(tmp_path, mo
     assert make_config({"run_name": "~x"}).run_name == "~x"  # a name, not a folder path
 
 
+def test_a_mistyped_name_gets_the_closest_known_one():
+    from kdac_jax.config import closest_name
+
+    known = ["ant", "halfcheetah", "HalfCheetah-v5", "Walker2d-v5"]
+    assert closest_name("antt", known) == "ant" and closest_name("Ant", known) == "ant"
+    assert closest_name("halfcheetah-v5", known) == "HalfCheetah-v5"  # case aside
+    assert closest_name("HalfCheetah-v9", known) == "HalfCheetah-v5"
+    assert closest_name("zzzzzz", known) is None
+
+
 def test_unknown_fields_and_yaml_keys_are_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config fields \\['etaa'\\]"):
         make_config({"etaa": 1.0})
