@@ -165,8 +165,7 @@ def train(config=None, run_dir=None, resume: bool = False, progress: bool = True
     _check_train_arguments(config, run_dir, progress_fn)
     from kdac_jax import runner  # heavy (jax, brax): imported on first use
 
-    if run_dir is not None and str(run_dir).startswith("~"):  # the user's home, not a folder named ~
-        run_dir = pathlib.Path(run_dir).expanduser()
+    run_dir = None if run_dir is None else config_lib.expand_home(run_dir)  # ~: the home, not a folder named ~
 
     if resume:
         if run_dir is None:
@@ -238,8 +237,7 @@ def load_policy(run_dir, step: int | None = None, seed_index: int = 0):
     from kdac_jax import checkpoint
     from kdac_jax import run_dir as run_dir_lib
 
-    if str(run_dir).startswith("~"):
-        run_dir = pathlib.Path(run_dir).expanduser()
+    run_dir = config_lib.expand_home(run_dir)
     part = run_dir_lib.setting_of(run_dir)
     if part is None:
         return checkpoint.load_policy(run_dir, step, seed_index)

@@ -149,8 +149,7 @@ def main(argv=None) -> int:
     try:
         overrides = parse_overrides(args)
         if args.resume is not None:
-            if args.resume.startswith("~"):  # --resume=~/runs/x: no shell expands it
-                args.resume = str(pathlib.Path(args.resume).expanduser())
+            args.resume = config_lib.expand_home(args.resume)  # --resume=~/runs/x: no shell expands it
             config = _resume_config(args, overrides)
             run_dir = args.resume
             done_at = runner.finished_at(run_dir, config)

@@ -611,8 +611,8 @@ def closest_name(name: str, known) -> str | None:
 def close_fields(unknown: list) -> str:
     """For unknown field names: the closest known field to each where one is close, as
     " ('num_env': did you mean num_envs?)", else ''."""
-    hints = [f"{name!r}: did you mean {match[0]}?" for name in unknown
-             for match in [difflib.get_close_matches(str(name), field_names(), n=1)] if match]
+    hints = [f"{name!r}: did you mean {close}?" for name in unknown
+             for close in [closest_name(name, field_names())] if close]
     return f" ({'; '.join(hints)})" if hints else ""
 
 
@@ -652,14 +652,20 @@ PATH_FIELDS = ("output_dir", "compilation_cache_dir")
 it does not (`--output_dir=~/runs`, a YAML file, the API), never a folder named `~`."""
 
 
+def expand_home(path):
+    """`path` with a leading `~` as the user's home folder (a str), else `path` unchanged (an empty
+    one stays empty, never the working folder)."""
+    return os.path.expanduser(path) if str(path).startswith("~") else path
+
+
 def _coerce(name: str, value):
     """`value` as field `name`'s type where that is exact, as the CLI and YAML give it: a numpy
     scalar as its Python value, an integral float for an int (1e6), a list for a tuple of ints,
     `~` expanded in a folder (`PATH_FIELDS`)."""
     hint = typing.get_type_hints(RunConfig)[name]
     value = _plain(value)
-    if name in PATH_FIELDS and isinstance(value, str) and value.startswith("~"):
-        return os.path.expanduser(value)
+    if name in PATH_FIELDS and isinstance(value, str):
+        return expand_home(value)
     if isinstance(value, (list, tuple)):
         value = [_plain(v) for v in value]
         value = [int(v) if isinstance(v, float) and v.is_integer() else v for v in value]
