@@ -1,5 +1,6 @@
 import collections
 import contextlib
+import dataclasses
 import os
 import pathlib
 import shutil
@@ -31,7 +32,11 @@ def pytest_configure(config):
     the many tests that compile the same tiny programs compile them once (about half the suite's
     time on 2 cores). The programs and their results are the same; only compiling is skipped.
     A test that sets its own cache dir (--compilation_cache_dir) uses that one. Every program is
-    kept, however fast it compiled (JAX's default skips those under 1 s: most of these)."""
+    kept, however fast it compiled (JAX's default skips those under 1 s: most of these).
+    Under `-n N` the tests are handed out one at a time, and the tests of one `xdist_group` (those
+    that share a trained run: the `mjx_run` fixture) go to one worker."""
+    if getattr(config.option, "dist", "no") == "load":  # plain `-n N`
+        config.option.dist = "loadgroup"
     if os.environ.get("PYTEST_XDIST_WORKER") or SUITE_CACHE_VAR in os.environ:
         return
     given = os.environ.get("XLA_FLAGS", "")
@@ -123,6 +128,55 @@ def critic_updates(train_state):
 def tiny_config(**overrides) -> RunConfig:
     """Tiny sizes that compile and run in seconds on a CPU."""
     return RunConfig(**tiny(overrides)).validate()
+
+
+MJX_SMOKE = dict(backend="mjx", num_envs=2, total_steps=100, warmup_steps=40, batch_size=16,
+                 episode_length=30, actor_hidden=(16,), critic_hidden=(16,), num_quantiles=4,
+                 mc_samples=2, update_ratio=0.5, log_every=20, eval_episodes=2, buffer_size=100)
+"""The MJX smoke run's sizes: few envs, few steps, tiny nets."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxRun:
+    """A short real-MJX run made once per test process: three training chunks from the reset,
+    checkpointed in a run dir (config.yaml, one checkpoint) that a notebook can restore."""
+    config: RunConfig
+    trainer: object
+    traces: TraceCounter
+    carry: object
+    metrics: dict
+    run_dir: pathlib.Path
+
+
+@pytest.fixture(scope="session")
+def mjx_run(tmp_path_factory):
+    """`mjx_run(env)`: the env's `MjxRun`, trained by the first test of this process that asks.
+    Each compile of an MJX program costs 10-40 s of CPU, so the tests that need a trained MJX
+    checkpoint share this one; they are put in one xdist_group, so that they share a worker."""
+    import jax
+
+    from kdac_jax import checkpoint, runner
+    from kdac_jax.trainer import make_train
+
+    made = {}
+
+    def run(env: str) -> MjxRun:
+        if env not in made:
+            config = tiny_config(env=env, output_dir=str(tmp_path_factory.mktemp("mjx")),
+                                 run_name=env, **MJX_SMOKE)
+            traces = TraceCounter()
+            trainer = make_train(config, traces)
+            carry = trainer.init(jax.random.PRNGKey(0))
+            for _ in range(3):
+                carry, metrics = trainer.train_chunk(carry)
+            run_dir = runner.new_run_dir(config)
+            saver = checkpoint.Checkpointer(run_dir, config)
+            saver.save(carry)
+            saver.close()
+            made[env] = MjxRun(config, trainer, traces, carry, metrics, run_dir)
+        return made[env]
+
+    return run
 
 
 def random_transitions(key, batch: int, obs_size: int, action_size: int):

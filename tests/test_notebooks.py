@@ -7,8 +7,7 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from kdac_jax import checkpoint, runner
-from kdac_jax.trainer import initial_key, make_train
+from kdac_jax import runner
 
 from conftest import tiny_config
 
@@ -46,25 +45,20 @@ def test_notebook_executes(path, tiny_run, tmp_path, monkeypatch):
     assert (tmp_path / "rollout.gif").stat().st_size > 0
 
 
+@pytest.mark.xdist_group("mjx_ant")  # the MJX ant smoke test's worker: its run is made once
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None,
                     reason="headless MuJoCo rendering needs OSMesa (apt-get install libosmesa6)")
-def test_notebook_renders_a_mujoco_rollout(tmp_path, monkeypatch):
-    config = tiny_config(env="ant", output_dir=str(tmp_path / "runs"), run_name="ant", num_envs=2,
-                         total_steps=60, warmup_steps=40, batch_size=16, episode_length=20,
-                         actor_hidden=(16,), critic_hidden=(16,), num_quantiles=4, mc_samples=2,
-                         log_every=20, eval_episodes=2, buffer_size=100)
-    run_dir = runner.new_run_dir(config)  # an untrained checkpoint is enough to render
-    saver = checkpoint.Checkpointer(run_dir, config)
-    saver.save(make_train(config).init(initial_key(config)))
-    saver.close()
+def test_notebook_renders_a_mujoco_rollout(mjx_run, tmp_path, monkeypatch):
+    run = mjx_run("ant")  # the smoke test's three chunks: a checkpoint is enough to render
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     monkeypatch.setenv("PYOPENGL_PLATFORM", "osmesa")
-    text = execute(NOTEBOOKS[0], run_dir, tmp_path / "out", monkeypatch)
+    text = execute(NOTEBOOKS[0], run.run_dir, tmp_path / "out", monkeypatch)
     assert "saved" in text and "rendering is not available" not in text, text
     import imageio.v2 as imageio
 
     frames = imageio.mimread(tmp_path / "out" / "rollout.gif")
-    assert len(frames) == 21 and frames[0].shape[:2] == (240, 320)
+    # the reset's frame and one per step: the barely trained ant stays up for its 30-step time limit
+    assert len(frames) == run.config.episode_length + 1 and frames[0].shape[:2] == (240, 320)
 
 
 def test_there_is_a_notebook():

@@ -14,7 +14,7 @@ def test_an_xla_flag_this_jaxlib_does_not_know_is_left_out_with_a_line(monkeypat
     monkeypatch.delenv(conftest.SUITE_CACHE_VAR, raising=False)
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    config = types.SimpleNamespace()
+    config = types.SimpleNamespace(option=types.SimpleNamespace(dist="no"))
     conftest.pytest_configure(config)
     shutil.rmtree(config._kdac_suite_cache)
     assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=1"
