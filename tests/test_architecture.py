@@ -8,7 +8,7 @@ PACKAGE = pathlib.Path(__file__).parent.parent / "kdac_jax"
 ORDER = ["files", "settings", "algorithms.kdac_settings", "algorithms.td3_settings",
          "algorithms.sac_settings", "algorithms.tqc_settings", "algorithms.sdpg_settings", "algorithms",
          "config", "kernels", "kernels.cuda_ffi", "kernels.cuda_sort", "kernels.fused_target",
-         "kernels.pallas_target", "losses",
+         "kernels.pallas_target", "kernels.sorting_network", "losses",
          "networks", "replay_buffer", "host_envs", "envs", "learner", "algorithms.kdac",
          "algorithms.td3", "algorithms.sac", "algorithms.tqc", "algorithms.sdpg",
          "evaluation", "sharding", "agent", "host_trainer", "mjx_trainer", "trainer", "checkpoint",
@@ -54,7 +54,8 @@ def test_imports_only_run_downwards():
 
 KDAC_NAMES = {"num_clipped", "q_clip", "k_start", "k_end", "k_decay", "clipped_at", "eta",
               "kl_regularization", "target_kernel", "sort_kernel", "mc_samples", "quantile_head",
-              "kdac", "fused_target", "cuda_sort", "target_mlp", "pallas_target"}
+              "kdac", "fused_target", "cuda_sort", "target_mlp", "pallas_target",
+              "sorting_network", "network_sort"}
 """Identifiers of KDAC's own math and settings (its learner module and config hold them)."""
 ALGORITHM_FREE = ["learner", "evaluation", "agent", "host_trainer", "mjx_trainer", "trainer",
                   "checkpoint", "records", "pacing", "runner", "api", "evaluate", "plots"]

@@ -216,7 +216,7 @@ CASES = [
     ("replay_buffer_cannot_fit", ["--num_seeds", "16", "--buffer_size", "2000000000"],
      "buffer_size=2,000,000,000 is too large here: the replay buffers of 16 agents"),
     ("too_many_devices", ["--num_devices", "64"], "num_devices=64 is invalid: only 1 local device"),
-    ("unknown_sort_kernel", ["--sort_kernel", "triton"], "sort_kernel='triton' is invalid: must be one of xla, cuda"),
+    ("unknown_sort_kernel", ["--sort_kernel", "triton"], "sort_kernel='triton' is invalid: must be one of auto, xla, network, cuda"),
     ("cuda_sort_without_gpu", ["--sort_kernel", "cuda"], "sort_kernel='cuda' is invalid here: it runs on a CUDA GPU"),
     ("resume_missing_dir", lambda d: ["--resume", str(d / "no_such_run")], "no run there"),
     ("resume_dir_without_config", lambda d: (d.joinpath("empty").mkdir(), ["--resume", str(d / "empty")])[-1],

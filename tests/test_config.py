@@ -61,7 +61,7 @@ BAD = [
     ({"sort_kernel": "cuda", "num_quantiles": 600},
      "num_quantiles=600 is invalid: must be <= 512 with sort_kernel=cuda"),
     ({"sort_kernel": "cuda", "quantile_head": "monotone"},
-     "sort_kernel='cuda' is invalid: must be xla with quantile_head=monotone"),
+     "sort_kernel='cuda' is invalid: must be auto or xla with quantile_head=monotone"),
     ({"eta": float("inf")}, "eta=inf is invalid: must be finite"),
     ({"actor_lr": float("nan")}, "actor_lr=nan is invalid: must be finite"),
     ({"act_with": "both"}, "act_with='both' is invalid: must be one of auto, target, online"),

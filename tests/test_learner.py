@@ -217,9 +217,9 @@ def test_monotone_head_skips_every_sort_and_matches_the_sorting_equations(monoto
     np.testing.assert_array_equal(loss, losses.clipped_quantile_huber_loss(quantiles, target, k))
     np.testing.assert_array_equal(learner.q_clip(state.critic_params, batch.obs, batch.action, k),
                                   losses.clipped_mean(quantiles, k))
-    # no sort left in the compiled update; the free head's update has them
+    # no sort left in the compiled update; the free head's update with XLA's sort has them
     jaxpr = lambda lr, st: str(jax.make_jaxpr(lr.step)(st, batch, key, k, member_hyperparams(config)))
     assert "sort" not in jaxpr(learner, state)
-    free = make_learner(dataclasses.replace(config, quantile_head="free"), OBS, ACT)
+    free = make_learner(dataclasses.replace(config, quantile_head="free", sort_kernel="xla"), OBS, ACT)
     assert "sort" in jaxpr(free, free.init(jax.random.PRNGKey(0), member_hyperparams(config)))
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from kdac_jax import losses
 from kdac_jax.algorithms.kdac_settings import unclipped_from
 from kdac_jax.config import setting_label
-from kdac_jax.kernels import cuda_sort, fused_target, pallas_target
+from kdac_jax.kernels import cuda_sort, fused_target, pallas_target, sorting_network
 from kdac_jax.learner import (ActorCriticState, Learner, Policy, action_saturation,
                               actor_critic_finite_parts, deterministic_act, deterministic_policy,
                               gradient_step, init_actor_critic, optimizers, polyak, Step)
@@ -72,13 +72,21 @@ def start_warnings(config) -> list[str]:
     return lines
 
 
+SORT_NAMES = {"xla": "XLA's sort", "network": "the sorting network", "cuda": "the CUDA row sort"}
+
+
 def start_notes(config) -> list[str]:
-    """Which code computes the KL target's critic pass, sorts and softmax (eqs. 25-27)."""
+    """Which code sorts the quantiles (eqs. 21-29) and computes the KL target's critic pass, sorts
+    and softmax (eqs. 25-27)."""
+    notes = []
+    if not monotone_head(config):
+        notes.append(f"quantile sorts: {SORT_NAMES[resolve_sort(config)]}"
+                     + (" (sort_kernel=auto)" if config.sort_kernel == "auto" else ""))
     if not config.kl_regularization:
-        return []
+        return notes
     kernel = "the fused CUDA kernel" if fused_target.resolve(config) == "cuda" else "XLA"
-    notes = [f"KL target's sorts and softmax: {kernel}"
-             + (" (target_kernel=auto)" if config.target_kernel == "auto" else "")]
+    notes.append(f"KL target's sorts and softmax: {kernel}"
+                 + (" (target_kernel=auto)" if config.target_kernel == "auto" else ""))
     if config.target_mlp != "xla":
         interpreted = " in Pallas's interpreter" if config.target_mlp == "pallas_interpret" else ""
         notes.append(f"KL target's critic pass: the Pallas kernel{interpreted} "
@@ -101,15 +109,25 @@ def sample_mc_actions(key, action, num_samples, mean, std, clip):
     return jnp.clip(samples, -1.0, 1.0) if clip else samples
 
 
+def resolve_sort(config) -> str:
+    """The sort a run uses: config.sort_kernel, with auto resolved in this process to network on a
+    CPU backend (where XLA's comparison sort is the largest part of an update), else xla."""
+    if config.sort_kernel != "auto":
+        return config.sort_kernel
+    return "network" if jax.default_backend() == "cpu" else "xla"
+
+
 def quantile_sort(config):
     """The sort every loss uses: none for the monotone head (ascending by construction), the CUDA
-    kernel for sort_kernel=cuda (checked and built here, before anything is compiled), else jnp's."""
+    kernel for sort_kernel=cuda (checked and built here, before anything is compiled), the sorting
+    network, or jnp's (`resolve_sort`)."""
     if monotone_head(config):
         return losses.presorted
-    if config.sort_kernel == "cuda":
+    kernel = resolve_sort(config)
+    if kernel == "cuda":
         cuda_sort.ensure_available()
         return cuda_sort.cuda_sort
-    return losses.sort_quantiles
+    return sorting_network.network_sort if kernel == "network" else losses.sort_quantiles
 
 
 def pallas_operands(config) -> str:

@@ -44,11 +44,13 @@ class KdacFields:
     """sigma of the Monte-Carlo action noise (eq. 26)."""
     mc_clip_actions: bool = setting(True)
     """Clip Monte-Carlo actions to the action bounds [-1, 1]."""
-    sort_kernel: str = setting("xla", choices=("xla", "cuda"))
-    """How the free head's quantiles are sorted (eqs. 21-29): xla (jnp.sort, any backend) or cuda, a
-    CUDA kernel of this package that sorts one row per warp (`kdac_jax.kernels.cuda_sort`; CUDA GPUs only,
-    built with nvcc on first use). The order and values of jnp.sort (bench/sort_kernel.py checks
-    them on the GPU); a resume may switch it."""
+    sort_kernel: str = setting("auto", choices=("auto", "xla", "network", "cuda"))
+    """How the free head's quantiles are sorted (eqs. 21-29): xla (jnp.sort, any backend), network
+    (a bitonic sorting network of elementwise steps, `kdac_jax.kernels.sorting_network`; any
+    backend, several times XLA's sort on a CPU), cuda, a CUDA kernel of this package that sorts one
+    row per warp (`kdac_jax.kernels.cuda_sort`; CUDA GPUs only, built with nvcc on first use), or
+    auto: network on a CPU, xla elsewhere. Each gives the order and values of jnp.sort
+    (bench/sort_kernel.py checks the CUDA kernel on the GPU); a resume may switch it."""
     target_kernel: str = setting("auto", choices=("auto", "xla", "cuda"))
     """How the per-state part of the KL target (eqs. 25, 27: each state's 1 + n rows sorted, the
     Boltzmann softmax over the n sampled rows per sorted index) is computed: xla (any backend), cuda,
@@ -96,8 +98,8 @@ def _clipping_decays(config):
 def _sort_kernel_fits(config):
     if config.sort_kernel == "cuda" and config.num_quantiles > CUDA_SORT_MAX_ROW:
         return "num_quantiles", f"must be <= {CUDA_SORT_MAX_ROW} with sort_kernel=cuda (the kernel's longest row)"
-    if config.sort_kernel == "cuda" and config.quantile_head == "monotone":
-        return "sort_kernel", "must be xla with quantile_head=monotone, whose quantiles need no sort"
+    if config.sort_kernel in ("network", "cuda") and config.quantile_head == "monotone":
+        return "sort_kernel", "must be auto or xla with quantile_head=monotone, whose quantiles need no sort"
     return None
 
 
