@@ -100,7 +100,12 @@ from kdac_jax.config import ALGORITHMS, RunConfig, foreign_fields  # noqa: E402
 TINY = dict(env="point_mass", num_envs=4, total_steps=4000, episode_length=50,
             actor_hidden=(32, 32), critic_hidden=(32, 32), num_quantiles=8, mc_samples=4,
             batch_size=32, warmup_steps=200, buffer_size=4000, update_ratio=0.5,
-            log_every=200, eval_every=1000, eval_episodes=4)
+            log_every=200, eval_every=1000, eval_episodes=4, sort_kernel="xla")
+"""The suite's tiny sizes. KDAC sorts with XLA's sort here, not the sorting network that
+`sort_kernel: auto` picks on a CPU: the network's steps cost more to trace and compile than they
+save in these short runs (the modules of tiny KDAC runs: 191 s against 179 s with XLA's sort, one
+run each). The network is tested in tests/test_sorting_network.py and trains KDAC's cartpole
+learning test (`sort_kernel="auto"`, tests/test_trainer.py)."""
 
 
 class TraceCounter(collections.Counter):

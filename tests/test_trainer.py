@@ -50,7 +50,7 @@ def test_learns_to_balance_cartpole_where_falling_ends_the_episode():
     config = tiny_config(env="cartpole", num_envs=8, total_steps=20_000, warmup_steps=1000,
                          batch_size=64, actor_hidden=(64, 64), critic_hidden=(64, 64),
                          num_quantiles=16, mc_samples=8, episode_length=200, log_every=1000,
-                         buffer_size=20_000, eval_episodes=16)
+                         buffer_size=20_000, eval_episodes=16, sort_kernel="auto")
     trainer = make_train(config)
     carry = trainer.warmup(trainer.init(jax.random.PRNGKey(0)))
     for _ in range(19):
