@@ -63,19 +63,24 @@ def test_sort_gradient_follows_the_permutation():
     assert not np.allclose(grad(xla_sort), 2 * x * cotangent)
 
 
-def test_losses_take_the_sort_they_are_given():
-    """The target and the clipped loss computed with the permutation sort equal jnp.sort's."""
-    q_s, q_next = jax.random.normal(jax.random.PRNGKey(5), (2, 4, 6, 16))
+def assert_losses_with(sort, width: int) -> None:
+    """The target and the clipped loss (value and gradient) computed with `sort` equal jnp.sort's."""
+    q_s, q_next = jax.random.normal(jax.random.PRNGKey(5), (2, 4, 6, width))
     reward, discount = jnp.ones(4), jnp.full(4, 0.99)
-    np.testing.assert_allclose(losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0, xla_sort),
+    np.testing.assert_allclose(losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0, sort),
                                losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0),
                                rtol=1e-6)
     quantiles, target = q_s[:, 0], q_next[:, 0]
     value_grad = lambda sort: jax.value_and_grad(
         lambda q: losses.clipped_quantile_huber_loss(q, target, 2, 1.0, sort))(quantiles)
-    (loss, grad), (ref_loss, ref_grad) = value_grad(xla_sort), value_grad(losses.sort_quantiles)
+    (loss, grad), (ref_loss, ref_grad) = value_grad(sort), value_grad(losses.sort_quantiles)
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-6)
     np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-9)
+
+
+def test_losses_take_the_sort_they_are_given():
+    """The target and the clipped loss computed with the permutation sort equal jnp.sort's."""
+    assert_losses_with(xla_sort, 16)
 
 
 @pytest.mark.skipif(jax.default_backend() == "gpu", reason="the refusal of a process without a CUDA backend")

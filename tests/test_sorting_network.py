@@ -14,7 +14,7 @@ from kdac_jax.algorithms import kdac
 from kdac_jax.config import ConfigError, make_config
 from kdac_jax.kernels.sorting_network import network_sort
 
-from test_cuda_sort import awkward_rows
+from test_cuda_sort import assert_losses_with, awkward_rows
 
 
 @pytest.mark.parametrize("width", [1, 2, 3, 5, 8, 16, 25, 37, 64, 100, 200])
@@ -39,17 +39,7 @@ def test_network_gradient_is_jnp_sorts():
 
 
 def test_losses_with_the_network_equal_losses_with_jnp_sort():
-    q_s, q_next = jax.random.normal(jax.random.PRNGKey(5), (2, 4, 6, 25))
-    reward, discount = jnp.ones(4), jnp.full(4, 0.99)
-    np.testing.assert_allclose(
-        losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0, network_sort),
-        losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0), rtol=1e-6)
-    quantiles, target = q_s[:, 0], q_next[:, 0]
-    value_grad = lambda sort: jax.value_and_grad(
-        lambda q: losses.clipped_quantile_huber_loss(q, target, 2, 1.0, sort))(quantiles)
-    (loss, grad), (ref_loss, ref_grad) = value_grad(network_sort), value_grad(losses.sort_quantiles)
-    np.testing.assert_allclose(loss, ref_loss, rtol=1e-6)
-    np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-9)
+    assert_losses_with(network_sort, 25)
 
 
 def test_auto_is_the_network_on_a_cpu_and_each_choice_is_its_sort(monkeypatch):
