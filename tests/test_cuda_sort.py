@@ -67,12 +67,12 @@ def assert_losses_with(sort, width: int) -> None:
     """The target and the clipped loss (value and gradient) computed with `sort` equal jnp.sort's."""
     q_s, q_next = jax.random.normal(jax.random.PRNGKey(5), (2, 4, 6, width))
     reward, discount = jnp.ones(4), jnp.full(4, 0.99)
-    np.testing.assert_allclose(losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0, sort),
-                               losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0),
-                               rtol=1e-6)
+    kl_target = lambda sort: jax.jit(
+        lambda: losses.kl_regularized_target(q_s, q_next, reward, discount, 1.0, sort))()
+    np.testing.assert_allclose(kl_target(sort), kl_target(losses.sort_quantiles), rtol=1e-6)
     quantiles, target = q_s[:, 0], q_next[:, 0]
-    value_grad = lambda sort: jax.value_and_grad(
-        lambda q: losses.clipped_quantile_huber_loss(q, target, 2, 1.0, sort))(quantiles)
+    value_grad = lambda sort: jax.jit(jax.value_and_grad(
+        lambda q: losses.clipped_quantile_huber_loss(q, target, 2, 1.0, sort)))(quantiles)
     (loss, grad), (ref_loss, ref_grad) = value_grad(sort), value_grad(losses.sort_quantiles)
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-6)
     np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-9)

@@ -17,15 +17,17 @@ from kdac_jax.kernels.sorting_network import network_sort
 from test_cuda_sort import assert_losses_with, awkward_rows
 
 
-@pytest.mark.parametrize("width", [1, 2, 3, 5, 8, 16, 25, 37, 64, 100, 200])
-def test_network_sorts_as_jnp_sort(width):
-    """Rows of any length (padded to a power of two inside), with ties, signed zeros, infinities
-    and NaNs: jnp.sort's values (NaN last; -0.0 equals +0.0 here), under jit, leading axes kept."""
-    x = jnp.tile(awkward_rows(), (1, 6))[:, :width].reshape(2, 3, width)
-    ranked = jax.jit(network_sort)(x)
-    assert ranked.shape == x.shape
-    np.testing.assert_array_equal(ranked, jnp.sort(x, axis=-1))  # NaNs compare equal here
-    assert int(jnp.isnan(ranked).sum()) == int(jnp.isnan(x).sum())  # the padding stays out
+def test_network_sorts_as_jnp_sort():
+    """Rows of any length (padded to a power of two inside: one, a power of two, and the lengths
+    just above one, up to 200), with ties, signed zeros, infinities and NaNs: jnp.sort's values
+    (NaN last; -0.0 equals +0.0 here), under jit, leading axes kept."""
+    rows = jnp.tile(awkward_rows(), (1, 6))
+    for width in (1, 2, 3, 5, 16, 17, 25, 100, 129, 200):
+        x = rows[:, :width].reshape(2, 3, width)
+        ranked = jax.jit(network_sort)(x)
+        assert ranked.shape == x.shape
+        np.testing.assert_array_equal(ranked, jnp.sort(x, axis=-1))  # NaNs compare equal here
+        assert int(jnp.isnan(ranked).sum()) == int(jnp.isnan(x).sum())  # the padding stays out
 
 
 def test_network_gradient_is_jnp_sorts():
