@@ -6,8 +6,8 @@ the KDAC update sorts 2B(1 + n) rows of N quantiles for its target (eq. 25) and 
 (eq. 21), and on a CPU those sorts were the largest part of an update. A bitonic network sorts a row
 of N padded to the next power of two P in log2(P)(log2(P) + 1) / 2 steps; each step pairs
 every column with a fixed partner by reshaping the row into halves and exchanges the pairs with
-elementwise selects over the whole array, which XLA:CPU vectorises. (A gather of each column's
-partner instead was 40x slower under XLA:CPU's default fusion emitters.)
+elementwise selects over the whole array, which XLA:CPU vectorises (docs/BENCHMARKS.md has the
+speed).
 
 The result is jnp.sort's, value for value: -0.0 ties +0.0, NaN sorts last (so the NaN padding
 fills the last P - N columns, after the row's own NaNs). Each step only moves values, so the
